@@ -1,0 +1,12 @@
+"""sdt6d-warp: a sparse 3D toolkit for multi-view 6D pose estimation in bin picking (SDT-6D).
+
+Modules, each importable on its own and without a GPU:
+  tsdf      multi-view depth fusion into a block-hashed sparse TSDF (numpy + Warp, no torch)
+  hashmap   the voxel hash table every sparse structure stands on
+  sparse    SparseTensor, kernel maps and sparse convolution as torch autograd functions
+  cluster   DBSCAN on votes;  icp  batched ICP refinement
+  data      BOP-format loading and the synthetic multi-view bin-scene generator
+  metrics   BOP pose-detection metrics and the ADD(-S) family
+The Warp kernels behind them live in sdt6d_warp.kernels (kernels/ in the repository).
+"""
+__version__ = "0.1.0"

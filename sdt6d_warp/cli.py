@@ -1,0 +1,39 @@
+"""The `sdt6d` command line: one sub-command per job, each implemented in its own module.
+
+  sdt6d demo   render a small multi-view bin scene, fuse it into a sparse TSDF, write PLY + PNG
+  sdt6d synth  generate a synthetic multi-view bin-picking dataset in BOP layout
+
+Sub-command modules are imported only when chosen, so `sdt6d --help` stays fast.
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+# name -> (module with `add_arguments(parser)` and `run(args)`, one-line help)
+COMMANDS = {
+    "demo": ("sdt6d_warp.demo", "render a multi-view bin scene, fuse it into a sparse TSDF, write PLY + PNG"),
+    "synth": ("sdt6d_warp.data.synth_cli", "generate a synthetic multi-view bin-picking dataset (BOP layout)"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = argparse.ArgumentParser(prog="sdt6d", description="SDT-6D sparse 3D toolkit")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (_module, help_text) in COMMANDS.items():
+        sub.add_parser(name, help=help_text, add_help=False)
+    if not argv or argv[0] in ("-h", "--help") or argv[0] not in COMMANDS:
+        parser.print_help()
+        return 0 if (not argv or argv[0] in ("-h", "--help")) else 2
+    name = argv[0]
+    module = importlib.import_module(COMMANDS[name][0])
+    cmd_parser = argparse.ArgumentParser(prog=f"sdt6d {name}", description=COMMANDS[name][1])
+    module.add_arguments(cmd_parser)
+    args = cmd_parser.parse_args(argv[1:])
+    return int(module.run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
