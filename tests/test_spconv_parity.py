@@ -1,0 +1,124 @@
+"""Parity with spconv 2.3.8 (its CPU build, the Native algorithm): one state_dict loaded into both.
+
+spconv's CPU convolutions are only correct with one torch thread, and their backward asks
+torch.cuda for a stream even on the CPU; both are handled here (see the fixture). Sites are
+compared as sets (rows sorted by (batch, x, y, z)) because spconv orders strided outputs by
+discovery, this engine lexicographically.
+"""
+import pytest
+import torch
+
+spconv = pytest.importorskip("spconv.pytorch")
+
+from sdt6d_warp.sparse import SparseConv3d, SparseInverseConv3d, SparseSequential, SparseTensor, SubMConv3d  # noqa: E402
+
+TOL = 1e-5
+
+
+@pytest.fixture
+def spconv_cpu(monkeypatch):
+    """spconv on the CPU: one torch thread, and a stream getter that does not need CUDA."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    if not torch.cuda.is_available():
+        import spconv.pytorch.cppcore as cppcore
+        import spconv.pytorch.ops as ops
+        monkeypatch.setattr(cppcore, "get_current_stream", lambda: 0)
+        monkeypatch.setattr(ops, "get_current_stream", lambda: 0)
+    yield spconv
+    torch.set_num_threads(threads)
+
+
+def _scene(seed=0, shape=(12, 10, 9), batch=2, density=0.25, channels=5):
+    g = torch.Generator().manual_seed(seed)
+    occ = torch.rand(batch, *shape, generator=g) < density
+    # a full boundary face so that padding and the grid edges matter
+    occ[0, -1, :, :3] = True
+    indices = occ.nonzero().int()
+    indices = indices[torch.randperm(len(indices), generator=g)].contiguous()
+    features = torch.randn(len(indices), channels, generator=g)
+    return features, indices, list(shape), batch
+
+
+def _sorted(indices, features):
+    b, x, y, z = indices.long().unbind(1)
+    key = ((b * 1024 + x) * 1024 + y) * 1024 + z
+    order = torch.argsort(key)
+    return indices[order], features[order]
+
+
+def _run_both(ours, theirs, features, indices, shape, batch):
+    theirs.load_state_dict(ours.state_dict(), strict=True)
+    ours.load_state_dict(theirs.state_dict(), strict=True)
+    xa = features.clone().requires_grad_(True)
+    xb = features.clone().requires_grad_(True)
+    ya = ours(SparseTensor(xa, indices, shape, batch))
+    yb = theirs(spconv.SparseConvTensor(xb, indices, shape, batch))
+    return xa, xb, ya, yb
+
+
+def _assert_same_sites(ya, yb):
+    ia, fa = _sorted(ya.indices, ya.features.detach())
+    ib, fb = _sorted(yb.indices, yb.features.detach())
+    assert list(ya.spatial_shape) == list(yb.spatial_shape)
+    assert torch.equal(ia, ib.int())
+    torch.testing.assert_close(fa, fb, atol=TOL, rtol=TOL)
+
+
+def _assert_same_grads(ours, theirs, xa, xb, ya, yb):
+    # one upstream gradient per site, matched through the site keys
+    g = torch.Generator().manual_seed(7)
+    ia, _ = _sorted(ya.indices, ya.features)
+    grad_sorted = torch.randn(len(ia), ya.features.shape[1], generator=g)
+
+    def scatter_grad(y):
+        order = _sorted_order(y.indices)
+        grad = torch.empty_like(grad_sorted)
+        grad[order] = grad_sorted
+        return grad
+
+    (ya.features * scatter_grad(ya)).sum().backward()
+    (yb.features * scatter_grad(yb)).sum().backward()
+    torch.testing.assert_close(xa.grad, xb.grad, atol=TOL, rtol=TOL)
+    for (name, pa), (_, pb) in zip(ours.named_parameters(), theirs.named_parameters()):
+        torch.testing.assert_close(pa.grad, pb.grad, atol=1e-4, rtol=TOL, msg=name)
+
+
+def _sorted_order(indices):
+    b, x, y, z = indices.long().unbind(1)
+    return torch.argsort(((b * 1024 + x) * 1024 + y) * 1024 + z)
+
+
+def test_submconv_matches_spconv(spconv_cpu):
+    features, indices, shape, batch = _scene(channels=5)
+    ours = SubMConv3d(5, 7, 3, indice_key="s1")
+    theirs = spconv_cpu.SubMConv3d(5, 7, 3, indice_key="s1")
+    xa, xb, ya, yb = _run_both(ours, theirs, features, indices, shape, batch)
+    # submanifold outputs keep the input rows in order on both sides
+    assert torch.equal(ya.indices, yb.indices)
+    torch.testing.assert_close(ya.features, yb.features, atol=TOL, rtol=TOL)
+    _assert_same_grads(ours, theirs, xa, xb, ya, yb)
+
+
+@pytest.mark.parametrize("kernel_size,stride,padding", [(3, 2, 1), (2, 2, 0)])
+def test_sparseconv_matches_spconv(spconv_cpu, kernel_size, stride, padding):
+    features, indices, shape, batch = _scene(seed=kernel_size, channels=4)
+    ours = SparseConv3d(4, 6, kernel_size, stride, padding, indice_key="down")
+    theirs = spconv_cpu.SparseConv3d(4, 6, kernel_size, stride, padding, indice_key="down")
+    xa, xb, ya, yb = _run_both(ours, theirs, features, indices, shape, batch)
+    _assert_same_sites(ya, yb)
+    _assert_same_grads(ours, theirs, xa, xb, ya, yb)
+
+
+def test_inverse_conv_matches_spconv(spconv_cpu):
+    features, indices, shape, batch = _scene(seed=3, channels=4)
+    ours = SparseSequential(SparseConv3d(4, 6, 3, 2, 1, indice_key="d1"), torch.nn.ReLU(),
+                            SparseInverseConv3d(6, 3, 3, indice_key="d1"))
+    theirs = spconv_cpu.SparseSequential(spconv_cpu.SparseConv3d(4, 6, 3, 2, 1, indice_key="d1"), torch.nn.ReLU(),
+                                         spconv_cpu.SparseInverseConv3d(6, 3, 3, indice_key="d1"))
+    xa, xb, ya, yb = _run_both(ours, theirs, features, indices, shape, batch)
+    # the inverse conv restores the strided conv's input sites in their original order
+    assert torch.equal(ya.indices, indices)
+    assert list(ya.spatial_shape) == shape
+    _assert_same_sites(ya, yb)
+    _assert_same_grads(ours, theirs, xa, xb, ya, yb)
