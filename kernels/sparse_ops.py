@@ -1,7 +1,8 @@
 """Sort-and-segment kernels behind sdt6d_warp.sparse.ops (coarsen, lift, window partitioning).
 
-The pattern: every element gets a uint64 key (kernels/hashmap.py pack_key of batch, x, y, z),
-a stable radix sort orders (key, row) pairs, `group_heads_kernel` marks where a new key starts,
+The pattern: every element gets a uint64 grid key (`grid_key`, mixed radix over the grid's
+batch, x, y, z extents, so the sort touches only the bits the grid needs), a stable radix sort
+orders (key, row) pairs, `group_heads_kernel` marks where a new key starts,
 an inclusive scan of the marks numbers the groups, and `group_fill_kernel` writes each row's
 group id, each group's first sorted position and its unpacked coordinates. Groups come out in key
 order and members in ascending row order, independent of thread scheduling.
@@ -18,7 +19,7 @@ from typing import Any
 
 import warp as wp
 
-from .hashmap import coords_in_range, hash_lookup, pack_key, unpack_key
+from .hashmap import hash_lookup, pack_key
 
 wp.set_module_options({"enable_backward": False})
 
@@ -32,26 +33,51 @@ def floor_div(a: int, b: int) -> int:
     return q
 
 
+@wp.func
+def grid_key(b: int, x: int, y: int, z: int, dims: wp.vec3i) -> wp.uint64:
+    """Mixed-radix key ((b X + x) Y + y) Z + z: lexicographic (batch, x, y, z) order in as few
+    bits as the grid needs, so the radix sort runs only over those bits."""
+    k = wp.uint64(b) * wp.uint64(dims[0]) + wp.uint64(x)
+    k = k * wp.uint64(dims[1]) + wp.uint64(y)
+    return k * wp.uint64(dims[2]) + wp.uint64(z)
+
+
+@wp.func
+def grid_unkey(key: wp.uint64, dims: wp.vec3i, lo: wp.vec3i) -> wp.vec4i:
+    z = int(key % wp.uint64(dims[2]))
+    k = key / wp.uint64(dims[2])
+    y = int(k % wp.uint64(dims[1]))
+    k = k / wp.uint64(dims[1])
+    x = int(k % wp.uint64(dims[0]))
+    b = int(k / wp.uint64(dims[0]))
+    return wp.vec4i(b, x + lo[0], y + lo[1], z + lo[2])
+
+
 @wp.kernel
 def site_keys_kernel(
     indices: wp.array2d(dtype=wp.int32),
+    batch_count: int,
     shift: wp.vec3i,
     divisor: wp.vec3i,
+    lo: wp.vec3i,
+    dims: wp.vec3i,
     keys: wp.array(dtype=wp.uint64),
     rows: wp.array(dtype=wp.int32),
     range_errors: wp.array(dtype=wp.int32),
 ):
-    """Key of floor((v + shift) / divisor) per site: the coarse parent or the window of a voxel."""
+    """Grid key of floor((v + shift) / divisor) - lo per site: its coarse parent or its window.
+    Sites whose cell falls outside [0, dims) or whose batch is outside [0, batch_count) are counted."""
     i = wp.tid()
     b = indices[i, 0]
-    x = floor_div(indices[i, 1] + shift[0], divisor[0])
-    y = floor_div(indices[i, 2] + shift[1], divisor[1])
-    z = floor_div(indices[i, 3] + shift[2], divisor[2])
+    x = floor_div(indices[i, 1] + shift[0], divisor[0]) - lo[0]
+    y = floor_div(indices[i, 2] + shift[1], divisor[1]) - lo[1]
+    z = floor_div(indices[i, 3] + shift[2], divisor[2]) - lo[2]
     rows[i] = i
-    if coords_in_range(b, x, y, z):
-        keys[i] = pack_key(b, x, y, z)
+    inside = b >= 0 and b < batch_count and x >= 0 and x < dims[0] and y >= 0 and y < dims[1] and z >= 0 and z < dims[2]
+    if inside:
+        keys[i] = grid_key(b, x, y, z, dims)
     else:
-        keys[i] = pack_key(0, 0, 0, 0)
+        keys[i] = wp.uint64(0)
         wp.atomic_add(range_errors, 0, 1)
 
 
@@ -72,11 +98,14 @@ def group_fill_kernel(
     sorted_rows: wp.array(dtype=wp.int32),
     group_scan: wp.array(dtype=wp.int32),
     count: int,
+    dims: wp.vec3i,
+    lo: wp.vec3i,
     group_of_row: wp.array(dtype=wp.int32),
     starts: wp.array(dtype=wp.int32),
     coords: wp.array2d(dtype=wp.int32),
 ):
-    """group_of_row[row] = group; starts[g] = first sorted position of group g; starts[G] = count."""
+    """group_of_row[row] = group; starts[g] = first sorted position of group g; starts[G] = count;
+    coords[g] = the group's [batch, x, y, z] (grid key decoded, lo added back)."""
     i = wp.tid()
     g = group_scan[i] - 1
     group_of_row[sorted_rows[i]] = g
@@ -85,7 +114,7 @@ def group_fill_kernel(
         head = group_scan[i - 1] != group_scan[i]
     if head:
         starts[g] = i
-        c = unpack_key(sorted_keys[i])
+        c = grid_unkey(sorted_keys[i], dims, lo)
         coords[g, 0] = c[0]
         coords[g, 1] = c[1]
         coords[g, 2] = c[2]

@@ -1,35 +1,37 @@
-"""Point -> voxel key kernel of the voxelizer (sdt6d_warp.sparse.ops.voxelize).
+"""Point -> voxel site kernel of the voxelizer (sdt6d_warp.sparse.ops.voxelize).
 
 Each point p of batch b gets the site v = floor((p - origin[b]) / voxel_size), computed in float64
-with a true floor (world coordinates may be negative; Warp's integer `//` truncates toward zero,
-which would fold the voxels either side of the origin into one). The site is packed into the
-hash-table key of kernels/hashmap.py, so sorting keys orders voxels by (batch, x, y, z).
+with a true floor (world coordinates may be negative; truncation toward zero would fold the voxels
+either side of the origin into one). The wrapper then keys and groups the sites with
+kernels/sparse_ops.py, once the largest site per axis (the grid's extent) is known.
 
-Bad points are counted instead of keyed, and the host wrapper raises with the counts:
+Bad points are counted instead of placed, and the host wrapper raises with the counts:
 stats[0] non-finite points, stats[1] points below the origin, stats[2] sites past the packable
 range, stats[3] batch ids outside [0, batch_count); stats[4:7] the largest site per axis.
 """
 import warp as wp
 
-from .hashmap import COORD_OFFSET, EMPTY_KEY, pack_key
+from .hashmap import COORD_OFFSET
 
 wp.set_module_options({"enable_backward": False})
 
 
 @wp.kernel
-def point_keys_kernel(
+def point_sites_kernel(
     points: wp.array(dtype=wp.vec3d),
     batch: wp.array(dtype=wp.int32),
     origin: wp.array(dtype=wp.vec3d),
     voxel_size: wp.float64,
     batch_count: int,
-    keys: wp.array(dtype=wp.uint64),
-    rows: wp.array(dtype=wp.int32),
+    sites: wp.array2d(dtype=wp.int32),
     stats: wp.array(dtype=wp.int32),
 ):
+    """sites[i] = [batch, x, y, z] of point i ([0, 0, 0, 0] for a counted bad point)."""
     i = wp.tid()
-    rows[i] = i
-    keys[i] = EMPTY_KEY
+    sites[i, 0] = 0
+    sites[i, 1] = 0
+    sites[i, 2] = 0
+    sites[i, 3] = 0
     b = batch[i]
     if b < 0 or b >= batch_count:
         wp.atomic_add(stats, 3, 1)
@@ -55,4 +57,7 @@ def point_keys_kernel(
     wp.atomic_max(stats, 4, x)
     wp.atomic_max(stats, 5, y)
     wp.atomic_max(stats, 6, z)
-    keys[i] = pack_key(b, x, y, z)
+    sites[i, 0] = b
+    sites[i, 1] = x
+    sites[i, 2] = y
+    sites[i, 3] = z

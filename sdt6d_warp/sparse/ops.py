@@ -70,8 +70,8 @@ def _key_buffers(n: int, device: torch.device) -> tuple[torch.Tensor, torch.Tens
     return torch.empty(2 * n, dtype=torch.int64, device=device), torch.empty(2 * n, dtype=torch.int32, device=device)
 
 
-def _group_sorted(keys: torch.Tensor, rows: torch.Tensor, n: int, device: str) -> _Groups:
-    """Group the first n (key, row) pairs of the 2n-long buffers by key (one host read)."""
+def _group_sorted(keys: torch.Tensor, rows: torch.Tensor, n: int, key_bits: int, dims, lo, device: str) -> _Groups:
+    """Group the first n (grid key, row) pairs of the 2n-long buffers by key (one host read)."""
     tdev = keys.device
     if n == 0:
         empty = torch.empty(0, dtype=torch.int32, device=tdev)
@@ -79,7 +79,7 @@ def _group_sorted(keys: torch.Tensor, rows: torch.Tensor, n: int, device: str) -
                        torch.empty((0, 4), dtype=torch.int32, device=tdev))
     wkeys = wp.from_torch(keys, dtype=wp.uint64)
     wrows = wp.from_torch(rows)
-    wp.utils.radix_sort_pairs(wkeys, wrows, n)
+    wp.utils.radix_sort_pairs(wkeys, wrows, n, 0, key_bits)
     sorted_keys, sorted_rows = wkeys[:n], wrows[:n]
     heads = torch.empty(n, dtype=torch.int32, device=tdev)
     scan = torch.empty(n, dtype=torch.int32, device=tdev)
@@ -91,31 +91,41 @@ def _group_sorted(keys: torch.Tensor, rows: torch.Tensor, n: int, device: str) -
     starts = torch.empty(count + 1, dtype=torch.int32, device=tdev)
     coords = torch.empty((count, 4), dtype=torch.int32, device=tdev)
     wp.launch(
-        K.group_fill_kernel, dim=n, inputs=[sorted_keys, sorted_rows, wscan, n],
+        K.group_fill_kernel, dim=n, inputs=[sorted_keys, sorted_rows, wscan, n, wp.vec3i(*dims), wp.vec3i(*lo)],
         outputs=[wp.from_torch(group_of_row), wp.from_torch(starts), wp.from_torch(coords)], device=device,
     )
     return _Groups(rows[:n], group_of_row, starts, coords)
 
 
-def _group_sites(indices: torch.Tensor, divisor: Sequence[int], shift: Sequence[int], device: str,
-                 name: str) -> _Groups:
-    """Group sites by floor((v + shift) / divisor), batch kept."""
+def _group_sites(indices: torch.Tensor, batch_count: int, spatial_shape: Sequence[int], divisor: Sequence[int],
+                 shift: Sequence[int], device: str, name: str) -> _Groups:
+    """Group sites [batch, x, y, z] of a grid of `spatial_shape` by floor((v + shift) / divisor).
+
+    The cells of the sites of [0, spatial_shape) span lo..hi per axis; a grid key over
+    (batch_count, hi - lo + 1) numbers them in (batch, x, y, z) order in the fewest bits."""
+    lo = [(0 + s) // d for s, d in zip(shift, divisor)]  # Python's // floors
+    dims = [(e - 1 + s) // d - l + 1 for e, s, d, l in zip(spatial_shape, shift, divisor, lo)]
+    cells = batch_count * dims[0] * dims[1] * dims[2]
+    if cells > 1 << 64:
+        raise ValueError(f"{name}: a grid of {batch_count} x {dims} cells does not fit 64-bit keys")
+    key_bits = max(1, (cells - 1).bit_length())
     n = indices.shape[0]
     keys, rows = _key_buffers(n, indices.device)
     if n == 0:
-        return _group_sorted(keys, rows, 0, device)
+        return _group_sorted(keys, rows, 0, key_bits, dims, lo, device)
     errors = torch.zeros(1, dtype=torch.int32, device=indices.device)
     wp.launch(
         K.site_keys_kernel, dim=n,
-        inputs=[wp.from_torch(indices.contiguous()), wp.vec3i(*shift), wp.vec3i(*divisor)],
+        inputs=[wp.from_torch(indices.contiguous()), batch_count, wp.vec3i(*shift), wp.vec3i(*divisor),
+                wp.vec3i(*lo), wp.vec3i(*dims)],
         outputs=[wp.from_torch(keys[:n], dtype=wp.uint64), wp.from_torch(rows[:n]), wp.from_torch(errors)],
         device=device,
     )
     bad = int(errors.item())
     if bad:
-        raise ValueError(f"{name}: {bad} sites fall outside the packable range (batch 0..{MAX_BATCH}, "
-                         f"|coordinate| < 2^17) after the shift")
-    return _group_sorted(keys, rows, n, device)
+        raise ValueError(f"{name}: {bad} sites lie outside spatial_shape {list(spatial_shape)} or batch "
+                         f"0..{batch_count - 1}")
+    return _group_sorted(keys, rows, n, key_bits, dims, lo, device)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -279,16 +289,15 @@ def voxelize(
     origin_t = _origin(points64, batch_ids.long(), batch_size, voxel_size, origin, single)
     origin_rows = origin_t.reshape(-1, 3).expand(batch_size, 3).contiguous()
 
-    keys, rows = _key_buffers(n, tdev)
+    sites = torch.empty((n, 4), dtype=torch.int32, device=tdev)
     stats = torch.zeros(7, dtype=torch.int32, device=tdev)
     with _arrays.torch_stream(device, points):
         if n:
             wp.launch(
-                VK.point_keys_kernel, dim=n,
+                VK.point_sites_kernel, dim=n,
                 inputs=[wp.from_torch(points64, dtype=wp.vec3d), wp.from_torch(batch_ids.contiguous()),
                         wp.from_torch(origin_rows, dtype=wp.vec3d), voxel_size, batch_size],
-                outputs=[wp.from_torch(keys[:n], dtype=wp.uint64), wp.from_torch(rows[:n]), wp.from_torch(stats)],
-                device=device,
+                outputs=[wp.from_torch(sites), wp.from_torch(stats)], device=device,
             )
         non_finite, below, beyond, bad_batch, *extent = stats.tolist()
         if bad_batch:
@@ -300,7 +309,8 @@ def voxelize(
         if beyond:
             raise ValueError(f"points: {beyond} points lie more than {SITE_MAX} voxels of {voxel_size} m from the "
                              f"origin; use a larger voxel_size or split the scene")
-        groups = _group_sorted(keys, rows, n, device)
+        spatial_shape = [e + 1 for e in extent] if n else [1, 1, 1]
+        groups = _group_sites(sites, batch_size, spatial_shape, (1, 1, 1), (0, 0, 0), device, "points")
 
     parts = []
     if features is not None:
@@ -314,7 +324,6 @@ def voxelize(
     if not parts:
         parts.append(torch.ones((groups.count, 1), dtype=points.dtype, device=tdev))
     voxel_features = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
-    spatial_shape = [e + 1 for e in extent] if n else [1, 1, 1]
     tensor = SparseTensor(voxel_features, groups.coords, spatial_shape, batch_size,
                           voxel_size=voxel_size, origin=origin_t)
     return tensor, groups.group_of_row.long(), origin_t
@@ -336,11 +345,13 @@ def _origin(points64: torch.Tensor, batch_ids: torch.Tensor, batch_size: int, vo
             raise ValueError("origin must be finite")
         return o
     lowest = torch.full((batch_size, 3), float("inf"), dtype=torch.float64, device=tdev)
-    if points64.shape[0]:
-        # non-finite points are reported by the key kernel; keep them out of the minimum
-        finite = torch.isfinite(points64).all(1, keepdim=True)
-        lowest = lowest.scatter_reduce(0, batch_ids[:, None].clamp(0, batch_size - 1).expand(-1, 3),
-                                       torch.where(finite, points64, float("inf")), reduce="amin")
+    if points64.shape[0] and single:
+        lowest = points64.amin(0, keepdim=True)
+    elif points64.shape[0]:
+        # clamped only to keep the scatter in bounds: bad ids and non-finite points (which can
+        # spoil the minimum) are reported by the site kernel before anything uses the origin
+        lowest = lowest.scatter_reduce(0, batch_ids[:, None].clamp(0, batch_size - 1).expand(-1, 3), points64,
+                                       reduce="amin")
     o = torch.floor(lowest / voxel_size) * voxel_size
     # rounding of the product may land an ulp above the minimum: step one voxel down then
     o = torch.where(o > lowest, o - voxel_size, o)
@@ -372,7 +383,7 @@ def coarsen(x: SparseTensor, factor: int, reduce: str = "mean") -> tuple[SparseT
     factor = int(factor)
     device = _device(x.indices)
     with _arrays.torch_stream(device, x.indices):
-        groups = _group_sites(x.indices, (factor,) * 3, (0, 0, 0), device, "x.indices")
+        groups = _group_sites(x.indices, x.batch_size, x.spatial_shape, (factor,) * 3, (0, 0, 0), device, "x.indices")
     features = _reduce_groups(x.features, groups, reduce, device)
     shape = [(s + factor - 1) // factor for s in x.spatial_shape]
     voxel_size = None if x.voxel_size is None else x.voxel_size * factor
@@ -537,7 +548,7 @@ def window_partition(x: SparseTensor, window_size, shift=0) -> WindowPartition:
     offset = _triple(shift, "shift", None)
     device = _device(x.indices)
     with _arrays.torch_stream(device, x.indices):
-        groups = _group_sites(x.indices, size, offset, device, "x.indices")
+        groups = _group_sites(x.indices, x.batch_size, x.spatial_shape, size, offset, device, "x.indices")
     starts = groups.starts.long()
     return WindowPartition(
         window_id=groups.group_of_row.long(), order=groups.sorted_rows.long(), offsets=starts,
