@@ -1,0 +1,225 @@
+"""Sparse convolution against dense torch convolutions on the densified grid.
+
+Forward, dX and dW of every algorithm are compared with F.conv3d (submanifold and strided) and
+F.conv_transpose3d (inverse) at the active sites, with Cin != Cout so that a transposed weight
+cannot pass; plus gradcheck in float64, bitwise determinism, the modules and CPU/CUDA parity.
+"""
+import pytest
+import torch
+import torch.nn.functional as F
+
+from sdt6d_warp.sparse import SparseConv3d, SparseInverseConv3d, SparseSequential, SparseTensor, SubMConv3d
+from sdt6d_warp.sparse.functional import ALGORITHMS, sparse_conv
+from sdt6d_warp.sparse.kernel_map import build_conv_map, build_subm_map
+
+SHAPE = [7, 6, 5]
+BATCH = 2
+CIN, COUT = 3, 5
+
+
+def _sites(seed, shape=SHAPE, density=0.3):
+    g = torch.Generator().manual_seed(seed)
+    occ = torch.rand(BATCH, *shape, generator=g) < density
+    occ[1, 0, 0, 0] = True  # boundary sites: a corner and a far edge
+    occ[0, -1, :, -1] = True
+    idx = occ.nonzero().int()
+    return idx[torch.randperm(len(idx), generator=g)].contiguous()
+
+
+def _dense(features, indices, shape):
+    out = features.new_zeros(BATCH, *shape, features.shape[1])
+    b, x, y, z = indices.long().unbind(1)
+    out[b, x, y, z] = features
+    return out.permute(0, 4, 1, 2, 3)
+
+
+def _at(dense, indices):
+    b, x, y, z = indices.long().unbind(1)
+    return dense.permute(0, 2, 3, 4, 1)[b, x, y, z]
+
+
+def _grads(out, inputs, grad):
+    return torch.autograd.grad(out, inputs, grad)
+
+
+def _check_against_dense(device, algo, idx, kmap, conv_dense, inverse=False, cin=CIN, cout=COUT, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    n_in = kmap.num_out if inverse else kmap.num_in
+    in_sites = kmap.out_indices if inverse else kmap.in_indices
+    out_sites = kmap.in_indices if inverse else kmap.out_indices
+    x = torch.randn(n_in, cin, generator=g, dtype=torch.float64)
+    w = torch.randn(cout, *kmap.kernel_size, cin, generator=g, dtype=torch.float64)
+    bias = torch.randn(cout, generator=g, dtype=torch.float64)
+    x, w, bias = (t.requires_grad_(True) for t in (x, w, bias))
+    y = sparse_conv(x.to(device), w.to(device), bias.to(device), kmap, inverse=inverse, algo=algo)
+    ref = _at(conv_dense(_dense(x, in_sites.cpu(), kmap.out_spatial_shape if inverse else kmap.in_spatial_shape),
+                         w, bias), out_sites.cpu())
+    torch.testing.assert_close(y.cpu(), ref, atol=1e-10, rtol=1e-10)
+    grad = torch.randn(ref.shape, generator=g, dtype=torch.float64)
+    got = _grads(y, (x, w, bias), grad.to(device))
+    want = _grads(ref, (x, w, bias), grad)
+    for name, a, b in zip(("dX", "dW", "dbias"), got, want):
+        assert b.abs().max() > 0, name
+        torch.testing.assert_close(a.cpu(), b, atol=1e-10, rtol=1e-10, msg=name)
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
+@pytest.mark.parametrize("ks,dil", [(1, 1), (3, 1), (3, 2)])
+def test_subm_conv_matches_conv3d(device, algo, ks, dil):
+    idx = _sites(ks * 10 + dil)
+    kmap = build_subm_map(idx.to(device), SHAPE, BATCH, ks, dil)
+    pad = (ks // 2) * dil
+    _check_against_dense(device, algo, idx, kmap, lambda d, w, b: F.conv3d(
+        d, w.permute(0, 4, 1, 2, 3), b, padding=pad, dilation=dil))
+
+
+CONVS = [(3, 2, 1, 1), (2, 2, 0, 1), (3, 1, 0, 2), (2, 1, 1, 1), (3, 2, 1, 2), (1, 2, 0, 1)]
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
+@pytest.mark.parametrize("ks,st,pad,dil", CONVS)
+def test_strided_conv_matches_conv3d(device, algo, ks, st, pad, dil):
+    idx = _sites(ks + 10 * st + 100 * pad + 1000 * dil)
+    kmap = build_conv_map(idx.to(device), SHAPE, BATCH, ks, st, pad, dil)
+    _check_against_dense(device, algo, idx, kmap, lambda d, w, b: F.conv3d(
+        d, w.permute(0, 4, 1, 2, 3), b, stride=st, padding=pad, dilation=dil))
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
+@pytest.mark.parametrize("ks,st,pad,dil", CONVS)
+def test_inverse_conv_matches_conv_transpose3d(device, algo, ks, st, pad, dil):
+    idx = _sites(ks + 10 * st + 100 * pad + 1000 * dil + 7)
+    kmap = build_conv_map(idx.to(device), SHAPE, BATCH, ks, st, pad, dil)
+    # output_padding makes conv_transpose3d land on the strided conv's input grid
+    reach = [(o - 1) * st - 2 * pad + dil * (ks - 1) + 1 for o in kmap.out_spatial_shape]
+    out_pad = [n - r for n, r in zip(SHAPE, reach)]
+    _check_against_dense(device, algo, idx, kmap, lambda d, w, b: F.conv_transpose3d(
+        d, w.permute(4, 0, 1, 2, 3), b, stride=st, padding=pad, dilation=dil, output_padding=out_pad),
+        inverse=True)
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
+def test_empty_offsets_and_single_voxel(device, algo):
+    # sites on one x line: every offset that moves in y or z finds nothing
+    line = torch.tensor([[0, x, 2, 2] for x in range(1, 6)] + [[1, 3, 0, 4]], dtype=torch.int32)
+    kmap = build_subm_map(line.to(device), SHAPE, BATCH, 3)
+    counts = torch.tensor(kmap.pairs().offsets).diff()
+    assert (counts == 0).sum() == 24  # only the three x offsets have pairs
+    _check_against_dense(device, algo, line, kmap, lambda d, w, b: F.conv3d(d, w.permute(0, 4, 1, 2, 3), b, padding=1))
+    single = torch.tensor([[1, 6, 5, 4]], dtype=torch.int32)  # the far corner of the grid
+    kmap = build_conv_map(single.to(device), SHAPE, BATCH, 3, 2, 1)
+    _check_against_dense(device, algo, single, kmap, lambda d, w, b: F.conv3d(
+        d, w.permute(0, 4, 1, 2, 3), b, stride=2, padding=1))
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
+def test_gradcheck(device, algo):
+    idx = _sites(3, shape=[4, 4, 3], density=0.35)
+    for kmap, inverse in ((build_subm_map(idx.to(device), [4, 4, 3], BATCH, 3), False),
+                          (build_conv_map(idx.to(device), [4, 4, 3], BATCH, 3, 2, 1), False),
+                          (build_conv_map(idx.to(device), [4, 4, 3], BATCH, 2, 2, 0), True)):
+        n = kmap.num_out if inverse else kmap.num_in
+        g = torch.Generator().manual_seed(1)
+        x = torch.randn(n, 2, generator=g, dtype=torch.float64).to(device).requires_grad_(True)
+        w = torch.randn(3, *kmap.kernel_size, 2, generator=g, dtype=torch.float64).to(device).requires_grad_(True)
+        b = torch.randn(3, generator=g, dtype=torch.float64).to(device).requires_grad_(True)
+        assert torch.autograd.gradcheck(lambda x, w, b: sparse_conv(x, w, b, kmap, inverse, algo), (x, w, b))
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
+def test_bitwise_deterministic(device, algo):
+    idx = _sites(9, shape=[16, 16, 16], density=0.15).to(device)
+    g = torch.Generator().manual_seed(2)
+    x = torch.randn(len(idx), 16, generator=g).to(device).requires_grad_(True)
+    w = torch.randn(24, 3, 3, 3, 16, generator=g).to(device).requires_grad_(True)
+    grad = torch.randn(len(idx), 24, generator=g).to(device)
+    runs = []
+    for _ in range(2):
+        kmap = build_subm_map(idx, [16, 16, 16], BATCH, 3)
+        y = sparse_conv(x, w, None, kmap, algo=algo)
+        runs.append((y, *torch.autograd.grad(y, (x, w), grad)))
+    for a, b in zip(*runs):
+        assert torch.equal(a, b)
+
+
+def test_modules_chain_and_key_reuse(device):
+    idx = _sites(11, shape=[8, 8, 8]).to(device)
+    g = torch.Generator().manual_seed(3)
+    feats = torch.randn(len(idx), CIN, generator=g).to(device)
+    x = SparseTensor(feats, idx, [8, 8, 8], BATCH, voxel_size=0.01, origin=(0.0, 0.0, 0.0))
+    net = SparseSequential(
+        SubMConv3d(CIN, 8, 3, indice_key="s0"), torch.nn.BatchNorm1d(8), torch.nn.ReLU(),
+        SubMConv3d(8, 8, 3, indice_key="s0"),
+        SparseConv3d(8, 16, 3, 2, 1, indice_key="d0"), torch.nn.ReLU(),
+        SparseInverseConv3d(16, COUT, 3, indice_key="d0"),
+    ).to(device)
+    y = net(x)
+    assert torch.equal(y.indices, idx) and y.spatial_shape == [8, 8, 8]
+    assert y.voxel_size == 0.01 and y.origin == (0.0, 0.0, 0.0)
+    assert set(y.indice_dict) == {"s0", "d0"} and not x.indice_dict
+    # both SubM layers used the one map stored under "s0"
+    h = net[0](x)
+    assert h.indice_dict["s0"] is not None
+    assert net[3](h.replace_feature(torch.zeros(len(idx), 8, device=device))).indice_dict["s0"] is h.indice_dict["s0"]
+    # the chain equals the composition of the functional ops
+    s = build_subm_map(idx, [8, 8, 8], BATCH, 3)
+    d = build_conv_map(idx, [8, 8, 8], BATCH, 3, 2, 1)
+    t = sparse_conv(feats, net[0].weight, net[0].bias, s)
+    t = torch.relu(net[1](t))
+    t = sparse_conv(t, net[3].weight, net[3].bias, s)
+    t = torch.relu(sparse_conv(t, net[4].weight, net[4].bias, d))
+    t = sparse_conv(t, net[6].weight, net[6].bias, d, inverse=True)
+    torch.testing.assert_close(y.features, t)
+    y.features.sum().backward()
+    assert all(p.grad is not None for p in net.parameters())
+
+
+def test_module_errors(device):
+    idx = _sites(12).to(device)
+    x = SparseTensor(torch.randn(len(idx), CIN, device=device), idx, SHAPE, BATCH)
+    with pytest.raises(ValueError, match="channels"):
+        SubMConv3d(4, 4, 3)(x)
+    with pytest.raises(ValueError, match="no kernel map"):
+        SparseInverseConv3d(CIN, 4, 3, indice_key="missing")(x)
+    with pytest.raises(ValueError, match="odd"):
+        SubMConv3d(CIN, 4, 2)
+    y = SparseConv3d(CIN, 4, 3, 2, 1, indice_key="k").to(device)(x)
+    with pytest.raises(ValueError, match="kernel_size"):
+        SparseInverseConv3d(4, CIN, 2, indice_key="k").to(device)(y)
+    with pytest.raises(ValueError, match="strided"):
+        SubMConv3d(4, 4, 3, indice_key="k").to(device)(y)
+    with pytest.raises(ValueError, match="dtype"):
+        sparse_conv(x.features.double(), torch.zeros(4, 3, 3, 3, CIN, device=device), None,
+                    build_subm_map(idx, SHAPE, BATCH, 3))
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
+def test_cpu_cuda_parity_and_half(cuda_device, algo):
+    idx = _sites(13, shape=[16, 16, 16], density=0.2)
+    g = torch.Generator().manual_seed(4)
+    x = torch.randn(len(idx), 16, generator=g)
+    w = torch.randn(32, 3, 3, 3, 16, generator=g) * 0.1
+    b = torch.randn(32, generator=g)
+    grad = torch.randn(len(idx), 32, generator=g)
+    outs = {}
+    tf32 = torch.backends.cuda.matmul.allow_tf32
+    torch.backends.cuda.matmul.allow_tf32 = False  # IEEE float32 on both sides
+    for dev in ("cpu", cuda_device):
+        xd, wd, bd = (t.to(dev).requires_grad_(True) for t in (x, w, b))
+        kmap = build_subm_map(idx.to(dev), [16, 16, 16], BATCH, 3)
+        y = sparse_conv(xd, wd, bd, kmap, algo=algo)
+        outs[dev] = [t.cpu() for t in (y, *torch.autograd.grad(y, (xd, wd, bd), grad.to(dev)))]
+    torch.backends.cuda.matmul.allow_tf32 = tf32
+    for a, c in zip(outs["cpu"], outs[cuda_device]):
+        torch.testing.assert_close(a, c, atol=1e-4, rtol=1e-4)
+    # float16 under autocast: same result to half precision, float16 out
+    xd, wd, bd = (t.to(cuda_device).requires_grad_(True) for t in (x, w, b))
+    kmap = build_subm_map(idx.to(cuda_device), [16, 16, 16], BATCH, 3)
+    with torch.autocast("cuda", dtype=torch.float16):
+        y = sparse_conv(xd, wd, bd, kmap, algo=algo)
+    assert y.dtype == torch.float16
+    gx, gw, gb = torch.autograd.grad(y, (xd, wd, bd), grad.to(cuda_device))
+    assert gw.dtype == torch.float32
+    torch.testing.assert_close(y.float().cpu(), outs["cpu"][0], atol=2e-2, rtol=2e-2)
+    torch.testing.assert_close(gx.float().cpu(), outs["cpu"][1], atol=2e-2, rtol=2e-2)
+    torch.testing.assert_close(gw.float().cpu(), outs["cpu"][2], atol=1e-1, rtol=2e-2)
