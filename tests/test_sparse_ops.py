@@ -122,6 +122,21 @@ def test_points_on_voxel_boundaries_go_to_the_upper_voxel(device):
     np.testing.assert_array_equal(coords[:, 3], [4, 3, 2, 1, 0, 0])
 
 
+def test_default_origin_never_lies_above_the_lowest_point(device):
+    # floor(m / s) * s rounds above m for this m (m / s is exactly -1922.0): a naive origin would
+    # put the lowest point at site -1
+    m = -3.8440000000000003
+    vs = 0.002
+    assert np.floor(m / vs) * vs > m
+    points = torch.tensor([[m, 0.0, 0.0], [0.0, m, 0.01]], dtype=torch.float64, device=device)
+    t, p2v, origin = voxelize(points, None, vs)
+    o = to_np(origin)
+    assert o[0] <= m and o[1] <= m and o[0] == pytest.approx(np.floor(m / vs) * vs - vs)
+    want = np.floor((to_np(points) - o) / vs).astype(np.int64)
+    assert want.min() >= 0
+    np.testing.assert_array_equal(to_np(t.indices)[to_np(p2v), 1:], want)
+
+
 def test_batches_never_share_a_voxel(device):
     rng = np.random.default_rng(3)
     base = rng.normal(size=(200, 3)) * 0.02
@@ -265,6 +280,10 @@ def test_coarsen_is_deterministic_and_rejects_bad_factor(device):
         coarsen(x, 0)
     with pytest.raises(ValueError, match="reduce"):
         coarsen(x, 2, reduce="sum")
+    outside = SparseTensor(x.features[:2], torch.tensor([[0, 1, 1, 1], [0, 40, 0, 0]], dtype=torch.int32,
+                                                        device=device), [40, 40, 40], 2)
+    with pytest.raises(ValueError, match="1 sites lie outside spatial_shape"):
+        coarsen(outside, 2)
 
 
 # ----------------------------------------------------------------------------------------------

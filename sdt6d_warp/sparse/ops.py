@@ -138,28 +138,26 @@ class _SegmentReduce(torch.autograd.Function):
     """out[g] = reduce(values[rows of group g]); reduce is 'mean' or 'max' (per channel)."""
 
     @staticmethod
-    def forward(ctx, values, groups_rows, starts, group_of_row, reduce, device):
-        work = values if values.dtype in _WARP_FLOATS else values.float()
-        work = work.detach().contiguous()
-        count = starts.shape[0] - 1
-        channels = work.shape[1]
+    def forward(ctx, values, sorted_rows, starts, group_of_row, reduce, device):
+        # Warp has no bfloat16: other float types are reduced in float32 and cast back
+        work = (values if values.dtype in _WARP_FLOATS else values.float()).detach().contiguous()
+        count, channels = starts.shape[0] - 1, work.shape[1]
         out = torch.empty((count, channels), dtype=work.dtype, device=work.device)
+        outputs = [out]
+        if reduce == "max":
+            arg_max = torch.empty((count, channels), dtype=torch.int64, device=work.device)
+            outputs.append(arg_max)
+        if count and channels:
+            kernel = K.segment_mean_kernel if reduce == "mean" else K.segment_max_kernel
+            with _arrays.torch_stream(device, values):
+                wp.launch(kernel, dim=(count, channels),
+                          inputs=[wp.from_torch(work), wp.from_torch(sorted_rows), wp.from_torch(starts)],
+                          outputs=[wp.from_torch(o) for o in outputs], device=device)
         ctx.reduce = reduce
         ctx.num_rows = values.shape[0]
-        if count and channels:
-            w_in = [wp.from_torch(work), wp.from_torch(groups_rows), wp.from_torch(starts)]
-            with _arrays.torch_stream(device, values):
-                if reduce == "mean":
-                    wp.launch(K.segment_mean_kernel, dim=(count, channels), inputs=w_in,
-                              outputs=[wp.from_torch(out)], device=device)
-                else:
-                    arg_max = torch.empty((count, channels), dtype=torch.int64, device=work.device)
-                    wp.launch(K.segment_max_kernel, dim=(count, channels), inputs=w_in,
-                              outputs=[wp.from_torch(out), wp.from_torch(arg_max)], device=device)
-        elif reduce == "max":
-            arg_max = torch.empty((count, channels), dtype=torch.int64, device=work.device)
         if reduce == "mean":
-            sizes = (starts[1:] - starts[:-1]).to(values.dtype)
+            # counts in float32 at least: bfloat16 cannot hold every count exactly
+            sizes = (starts[1:] - starts[:-1]).to(torch.float64 if values.dtype == torch.float64 else torch.float32)
             ctx.save_for_backward(group_of_row.long(), sizes)
         else:
             ctx.save_for_backward(arg_max)
@@ -169,7 +167,7 @@ class _SegmentReduce(torch.autograd.Function):
     def backward(ctx, grad_out):
         if ctx.reduce == "mean":
             group_of_row, sizes = ctx.saved_tensors
-            grad_values = (grad_out / sizes.to(grad_out.dtype)[:, None])[group_of_row]
+            grad_values = (grad_out.to(sizes.dtype) / sizes[:, None])[group_of_row].to(grad_out.dtype)
         else:
             (arg_max,) = ctx.saved_tensors
             grad_values = grad_out.new_zeros((ctx.num_rows, grad_out.shape[1]))
