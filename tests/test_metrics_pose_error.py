@@ -66,8 +66,9 @@ def test_quarter_turn_of_a_cube():
     Re = rot_z(math.pi / 2)
     assert mssd(Re, ZERO, I3, ZERO, CUBE, [{"R": I3, "t": ZERO}]) == pytest.approx(2.0, abs=1e-12)
     assert add(Re, ZERO, I3, ZERO, CUBE) == pytest.approx(2.0, abs=1e-12)
-    # the cube maps onto itself: nearest-point distance is zero
+    # the cube maps onto itself: nearest-point distance is zero (both neighbour searches)
     assert adi(Re, ZERO, I3, ZERO, CUBE) == pytest.approx(0.0, abs=1e-12)
+    assert adi_batch(Re, ZERO, I3, ZERO, CUBE, method="matmul")[0] == pytest.approx(0.0, abs=1e-12)
     # with the quarter turn as a discrete symmetry MSSD is zero too
     syms = symmetry_transformations({"symmetries_discrete": [np.eye(4).reshape(-1).tolist(),
                                                              np.block([[rot_z(math.pi / 2), np.zeros((3, 1))],
@@ -172,6 +173,9 @@ def test_batched_match_references(device, chunk_elems):
         "mspd": mspd_batch(T(Re), T(te), T(Rg), T(tg), T(K), T(pts), syms, chunk_elems=chunk_elems).cpu().numpy(),
         "add": add_batch(T(Re), T(te), T(Rg), T(tg), T(pts), chunk_elems=chunk_elems).cpu().numpy(),
         "adi": adi_batch(T(Re), T(te), T(Rg), T(tg), T(pts), chunk_elems=chunk_elems).cpu().numpy(),
+        "adi_matmul": adi_batch(T(Re), T(te), T(Rg), T(tg), T(pts), chunk_elems=chunk_elems,
+                                method="matmul").cpu().numpy(),
+        "adi_kdtree": adi_batch(T(Re), T(te), T(Rg), T(tg), T(pts), method="kdtree").cpu().numpy(),
     }
     want = {
         "mssd": [ref_mssd(Re[k], te[k], Rg[k], tg[k], pts, syms) for k in range(B)],
@@ -179,6 +183,7 @@ def test_batched_match_references(device, chunk_elems):
         "add": [np.linalg.norm(pts @ Re[k].T + te[k] - pts @ Rg[k].T - tg[k], axis=1).mean() for k in range(B)],
         "adi": [ref_adi(Re[k], te[k], Rg[k], tg[k], pts) for k in range(B)],
     }
+    want["adi_matmul"] = want["adi_kdtree"] = want["adi"]
     for name in got:
         np.testing.assert_allclose(got[name], want[name], rtol=1e-10, atol=1e-12, err_msg=name)
 

@@ -110,7 +110,7 @@ def add_family_scores(records: Sequence[InstanceDistances], symmetric_cls_ids: I
 
 def evaluate_add_family(pairs: Sequence[tuple], models: Mapping[int, np.ndarray], *,
                         symmetric_cls_ids: Iterable[int] = YCB_SYMMETRIC_CLASS_IDS, device=None,
-                        dtype: torch.dtype = torch.float64, chunk_elems: int = DEFAULT_CHUNK_ELEMS) -> dict:
+                        dtype: torch.dtype = torch.float64, chunk_elems: int | None = DEFAULT_CHUNK_ELEMS) -> dict:
     """Scores of GT instances against their estimates.
 
     pairs: one tuple (cls_id, R_gt, t_gt, R_est, t_est) per GT instance, metres, with R_est and

@@ -244,7 +244,7 @@ def evaluate_bop24(estimates: Iterable[PoseEstimate], gt: Mapping[tuple, ImageGT
                    mm_per_unit: float = 1000.0, exclude_obj_ids: Iterable[int] = (),
                    max_estimates_per_image: int | None = MAX_ESTIMATES_PER_IMAGE, visib_gt_min: float = VISIB_GT_MIN,
                    error_types: Sequence[ErrorType] = BOP24_ERROR_TYPES, device=None,
-                   dtype: torch.dtype = torch.float64, chunk_elems: int = DEFAULT_CHUNK_ELEMS) -> dict:
+                   dtype: torch.dtype = torch.float64, chunk_elems: int | None = DEFAULT_CHUNK_ELEMS) -> dict:
     """BOP24 detection scores of `estimates` against `gt` ({(scene_id, im_id): ImageGT}).
 
     `gt` order is the toolkit's target order (it only decides ties in score between images).

@@ -10,7 +10,8 @@ Two layers:
 * `*_batch` take stacks of B pose pairs (R (B, 3, 3), t (B, 3) or (B, 3, 1)) against one object
   model and return B errors, computed with torch in float64 by default, on the device of the
   inputs (or `device=`). Work is split into chunks of at most `chunk_elems` scalars per
-  intermediate tensor, so 315-element symmetry sets and dense models fit in bounded memory.
+  intermediate tensor (by default small on the CPU, where cache-sized chunks run fastest, and
+  large on CUDA), so 315-element symmetry sets and dense models fit in bounded memory.
 
 Definitions (x: model points, (R_e, t_e) estimate, (R_g, t_g) ground truth, S the symmetries):
   MSSD = min_S max_x |(R_e x + t_e) - (R_g (R_s x + t_s) + t_g)|
@@ -34,8 +35,20 @@ import torch
 __all__ = ["mssd", "mspd", "add", "adi", "mssd_batch", "mspd_batch", "add_batch", "adi_batch",
            "DEFAULT_CHUNK_ELEMS"]
 
-# Upper bound on the scalars held by one intermediate tensor (float64: 8 bytes each -> 256 MiB).
-DEFAULT_CHUNK_ELEMS = 1 << 25
+# Upper bound on the scalars held by one intermediate tensor. None picks per device: on the CPU
+# small cache-sized chunks are about 3x faster than large ones (measured, 315 symmetries x 1000
+# points); on CUDA large chunks (float64: 256 MiB) keep the launch count low.
+DEFAULT_CHUNK_ELEMS = None
+CPU_CHUNK_ELEMS = 1 << 16
+CUDA_CHUNK_ELEMS = 1 << 25
+
+
+def _chunk_limit(chunk_elems, device: torch.device) -> int:
+    if chunk_elems is not None:
+        if int(chunk_elems) < 1:
+            raise ValueError(f"chunk_elems: expected a positive number of elements, got {chunk_elems}")
+        return int(chunk_elems)
+    return CUDA_CHUNK_ELEMS if device.type == "cuda" else CPU_CHUNK_ELEMS
 
 
 # ----------------------------------------------------------------------------- input handling
@@ -123,41 +136,49 @@ def _chunk(total: int, per_item: int, chunk_elems: int) -> int:
 # ----------------------------------------------------------------------------- batched kernels
 
 def _sym_min_max(R_e, t_e, R_g, t_g, pts, Rs, ts, K, chunk_elems) -> torch.Tensor:
-    """Core of MSSD (K None) and MSPD (K given): (B,) errors, chunked over poses, symmetries, points."""
+    """Core of MSSD (K None) and MSPD (K given): (B,) errors, chunked over poses, symmetries, points.
+
+    Points are kept coordinate-major ((..., 3, n)) so that the per-point reductions run over
+    contiguous memory; squared distances are maximised and the square root taken once at the
+    end (sqrt is monotone, so the maximum is the same number).
+    """
     B, n, S = R_e.shape[0], pts.shape[0], Rs.shape[0]
     out = torch.empty(B, dtype=pts.dtype, device=pts.device)
-    n_chunk = _chunk(n, 3 * S, chunk_elems) if 3 * S * n > chunk_elems else n
-    s_chunk = _chunk(S, 3 * n_chunk, chunk_elems)
-    b_chunk = _chunk(B, 3 * n_chunk * s_chunk, chunk_elems)
+    if B == 0:
+        return out
+    x_t = pts.T.contiguous()                                               # (3, n)
+    n_chunk = _chunk(n, 6 * S, chunk_elems) if 6 * S * n > chunk_elems else n
+    s_chunk = _chunk(S, 6 * n_chunk, chunk_elems)
+    b_chunk = _chunk(B, 6 * n_chunk * s_chunk, chunk_elems)
     for b0 in range(0, B, b_chunk):
         b1 = min(B, b0 + b_chunk)
         Re, te, Rg, tg = R_e[b0:b1], t_e[b0:b1], R_g[b0:b1], t_g[b0:b1]
         # ground-truth poses composed with each symmetry, as the toolkit: R_g R_s, R_g t_s + t_g
-        R_gs = torch.einsum("bij,sjk->bsik", Rg, Rs)                      # (b, S, 3, 3)
-        t_gs = torch.einsum("bij,sj->bsi", Rg, ts) + tg[:, None, :]       # (b, S, 3)
+        R_gs = torch.matmul(Rg[:, None], Rs[None])                             # (b, S, 3, 3)
+        t_gs = torch.matmul(Rg[:, None], ts[None, :, :, None])[..., 0] + tg[:, None, :]   # (b, S, 3)
         best = torch.full((b1 - b0,), float("inf"), dtype=pts.dtype, device=pts.device)
         for s0 in range(0, S, s_chunk):
             s1 = min(S, s0 + s_chunk)
             worst = torch.zeros((b1 - b0, s1 - s0), dtype=pts.dtype, device=pts.device)
             for n0 in range(0, n, n_chunk):
-                x = pts[n0:n0 + n_chunk]
-                est = x @ Re.transpose(1, 2) + te[:, None, :]                          # (b, m, 3)
-                gt = torch.einsum("mk,bsik->bsmi", x, R_gs[:, s0:s1]) + t_gs[:, s0:s1, None, :]  # (b, s, m, 3)
+                x = x_t[:, n0:n0 + n_chunk]                                        # (3, m)
+                est = torch.matmul(Re, x) + te[:, :, None]                         # (b, 3, m)
+                gt = torch.matmul(R_gs[:, s0:s1], x) + t_gs[:, s0:s1, :, None]     # (b, s, 3, m)
                 if K is not None:
                     Kb = K[b0:b1]
-                    est = est @ Kb.transpose(1, 2)
-                    est = est[..., :2] / est[..., 2:3]
-                    gt = torch.einsum("bsmk,bik->bsmi", gt, Kb)
-                    gt = gt[..., :2] / gt[..., 2:3]
-                dist = torch.linalg.vector_norm(gt - est[:, None], dim=-1)            # (b, s, m)
-                worst = torch.maximum(worst, dist.amax(dim=-1))
+                    est = torch.matmul(Kb, est)
+                    est = est[:, :2] / est[:, 2:3]
+                    gt = torch.matmul(Kb[:, None], gt)
+                    gt = gt[:, :, :2] / gt[:, :, 2:3]
+                d2 = (gt - est[:, None]).square_().sum(dim=2)                     # (b, s, m)
+                worst = torch.maximum(worst, d2.amax(dim=-1))
             best = torch.minimum(best, worst.amin(dim=-1))
-        out[b0:b1] = best
+        out[b0:b1] = best.sqrt()
     return out
 
 
 def mssd_batch(R_est, t_est, R_gt, t_gt, pts, syms=None, *, early_out_diameter: float | None = None,
-               device=None, dtype: torch.dtype = torch.float64, chunk_elems: int = DEFAULT_CHUNK_ELEMS):
+               device=None, dtype: torch.dtype = torch.float64, chunk_elems: int | None = DEFAULT_CHUNK_ELEMS):
     """MSSD of B pose pairs against one model; (B,) errors in the units of pts and t.
 
     early_out_diameter: when given, pairs with |t_est - t_gt| >= diameter get +inf without being
@@ -170,6 +191,7 @@ def mssd_batch(R_est, t_est, R_gt, t_gt, pts, syms=None, *, early_out_diameter: 
         raise ValueError(f"R_est/R_gt: expected the same number of poses, got {R_e.shape[0]} and {R_g.shape[0]}")
     x = _points(pts, dtype, dev)
     Rs, ts = _symmetries(syms, dtype, dev)
+    chunk_elems = _chunk_limit(chunk_elems, dev)
     out = torch.full((R_e.shape[0],), float("inf"), dtype=dtype, device=dev)
     if early_out_diameter is None:
         keep = torch.arange(R_e.shape[0], device=dev)
@@ -181,7 +203,7 @@ def mssd_batch(R_est, t_est, R_gt, t_gt, pts, syms=None, *, early_out_diameter: 
 
 
 def mspd_batch(R_est, t_est, R_gt, t_gt, K, pts, syms=None, *, device=None, dtype: torch.dtype = torch.float64,
-               chunk_elems: int = DEFAULT_CHUNK_ELEMS):
+               chunk_elems: int | None = DEFAULT_CHUNK_ELEMS):
     """MSPD of B pose pairs against one model; (B,) errors in pixels. K: (3, 3) or (B, 3, 3)."""
     dev = _pick_device(device, R_est, pts)
     R_e, t_e = _poses(R_est, t_est, "est", dtype, dev)
@@ -191,13 +213,14 @@ def mspd_batch(R_est, t_est, R_gt, t_gt, K, pts, syms=None, *, device=None, dtyp
     Kb = _intrinsics(K, R_e.shape[0], dtype, dev)
     x = _points(pts, dtype, dev)
     Rs, ts = _symmetries(syms, dtype, dev)
+    chunk_elems = _chunk_limit(chunk_elems, dev)
     if R_e.shape[0] == 0:
         return _out(torch.empty(0, dtype=dtype, device=dev), R_est)
     return _out(_sym_min_max(R_e, t_e, R_g, t_g, x, Rs, ts, Kb, chunk_elems), R_est)
 
 
 def add_batch(R_est, t_est, R_gt, t_gt, pts, *, device=None, dtype: torch.dtype = torch.float64,
-              chunk_elems: int = DEFAULT_CHUNK_ELEMS):
+              chunk_elems: int | None = DEFAULT_CHUNK_ELEMS):
     """ADD of B pose pairs against one model; (B,) mean point distances."""
     dev = _pick_device(device, R_est, pts)
     R_e, t_e = _poses(R_est, t_est, "est", dtype, dev)
@@ -206,6 +229,7 @@ def add_batch(R_est, t_est, R_gt, t_gt, pts, *, device=None, dtype: torch.dtype 
         raise ValueError(f"R_est/R_gt: expected the same number of poses, got {R_e.shape[0]} and {R_g.shape[0]}")
     x = _points(pts, dtype, dev)
     B, n = R_e.shape[0], x.shape[0]
+    chunk_elems = _chunk_limit(chunk_elems, dev)
     out = torch.empty(B, dtype=dtype, device=dev)
     b_chunk = _chunk(B, 6 * n, chunk_elems)
     for b0 in range(0, B, b_chunk):
@@ -217,13 +241,21 @@ def add_batch(R_est, t_est, R_gt, t_gt, pts, *, device=None, dtype: torch.dtype 
 
 
 def adi_batch(R_est, t_est, R_gt, t_gt, pts, *, device=None, dtype: torch.dtype = torch.float64,
-              chunk_elems: int = DEFAULT_CHUNK_ELEMS):
+              chunk_elems: int | None = DEFAULT_CHUNK_ELEMS, method: str = "auto"):
     """ADD-S of B pose pairs against one model; (B,) mean nearest-neighbour distances GT -> estimate.
 
-    Nearest neighbours by exact pairwise distances (torch.cdist without the matrix-product
-    shortcut, whose cancellation would leave a non-zero error for identical poses), chunked
-    over poses and GT points.
+    method 'matmul' (the default on CUDA): the nearest estimated point of each GT point is found
+    by a matrix product (|e|^2 - 2 g.e, chunked over poses and GT points; both point sets first
+    shifted by -t_gt so the values stay small), and its distance then recomputed exactly from the
+    coordinates, so that identical poses give exactly 0. The product's rounding can only pick a
+    neighbour whose squared distance ties the nearest to ~1e-16 of the squared object size.
+    method 'kdtree' (the default on the CPU, where it is several times faster): scipy's cKDTree
+    per pose, the toolkit's own method.
     """
+    if method not in ("auto", "matmul", "kdtree"):
+        raise ValueError(f"method: expected 'auto', 'matmul' or 'kdtree', got {method!r}")
+    if method == "kdtree" or (method == "auto" and _pick_device(device, R_est, pts).type == "cpu" and _cKDTree() is not None):
+        return _adi_kdtree(R_est, t_est, R_gt, t_gt, pts, dtype)
     dev = _pick_device(device, R_est, pts)
     R_e, t_e = _poses(R_est, t_est, "est", dtype, dev)
     R_g, t_g = _poses(R_gt, t_gt, "gt", dtype, dev)
@@ -231,19 +263,52 @@ def adi_batch(R_est, t_est, R_gt, t_gt, pts, *, device=None, dtype: torch.dtype 
         raise ValueError(f"R_est/R_gt: expected the same number of poses, got {R_e.shape[0]} and {R_g.shape[0]}")
     x = _points(pts, dtype, dev)
     B, n = R_e.shape[0], x.shape[0]
+    chunk_elems = _chunk_limit(chunk_elems, dev)
     out = torch.empty(B, dtype=dtype, device=dev)
-    m_chunk = _chunk(n, n, chunk_elems)
-    b_chunk = _chunk(B, m_chunk * n, chunk_elems)
+    m_chunk = _chunk(n, 2 * n, chunk_elems)
+    b_chunk = _chunk(B, 2 * m_chunk * n, chunk_elems)
     for b0 in range(0, B, b_chunk):
         sl = slice(b0, b0 + b_chunk)
-        est = x @ R_e[sl].transpose(1, 2) + t_e[sl, None, :]          # (b, n, 3)
-        gt = x @ R_g[sl].transpose(1, 2) + t_g[sl, None, :]
+        est = x @ R_e[sl].transpose(1, 2) + (t_e[sl] - t_g[sl])[:, None, :]   # (b, n, 3), GT origin
+        gt = x @ R_g[sl].transpose(1, 2)
+        est_sq = est.square().sum(dim=-1)                                      # (b, n)
         total = torch.zeros(est.shape[0], dtype=dtype, device=dev)
         for m0 in range(0, n, m_chunk):
-            d = torch.cdist(gt[:, m0:m0 + m_chunk], est, compute_mode="donot_use_mm_for_euclid_dist")
-            total += d.amin(dim=-1).sum(dim=-1)
+            g = gt[:, m0:m0 + m_chunk]                                         # (b, m, 3)
+            score = torch.baddbmm(est_sq[:, None, :], g, est.transpose(1, 2), alpha=-2.0)   # (b, m, n)
+            nn = torch.gather(est, 1, score.argmin(dim=-1)[..., None].expand(-1, -1, 3))  # (b, m, 3)
+            total += torch.linalg.vector_norm(g - nn, dim=-1).sum(dim=-1)
         out[sl] = total / n
-    return _out(out, R_est)
+    return out if isinstance(R_est, torch.Tensor) else out.cpu().numpy()
+
+
+def _cKDTree():
+    try:
+        from scipy.spatial import cKDTree
+    except ImportError:     # scipy comes with scikit-learn; without it the matmul path serves
+        return None
+    return cKDTree
+
+
+def _adi_kdtree(R_est, t_est, R_gt, t_gt, pts, dtype):
+    tree_cls = _cKDTree()
+    if tree_cls is None:
+        raise ImportError("adi_batch(method='kdtree') needs scipy")
+    cpu = torch.device("cpu")
+    R_e, t_e = _poses(R_est, t_est, "est", torch.float64, cpu)
+    R_g, t_g = _poses(R_gt, t_gt, "gt", torch.float64, cpu)
+    if R_e.shape[0] != R_g.shape[0]:
+        raise ValueError(f"R_est/R_gt: expected the same number of poses, got {R_e.shape[0]} and {R_g.shape[0]}")
+    x = _points(pts, torch.float64, cpu).numpy()
+    Re, te, Rg, tg = (a.numpy() for a in (R_e, t_e, R_g, t_g))
+    out = np.empty(Re.shape[0])
+    for k in range(Re.shape[0]):
+        dist, _ = tree_cls(x @ Re[k].T + te[k]).query(x @ Rg[k].T + tg[k], k=1)
+        out[k] = dist.mean()
+    res = torch.as_tensor(out, dtype=dtype)
+    if isinstance(R_est, torch.Tensor):
+        return res.to(R_est.device)
+    return res.numpy()
 
 
 # ----------------------------------------------------------------------------- toolkit signatures
