@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from sdt6d_warp.sparse import SparseTensor, coarsen, lift, voxelize, window_partition
-from sdt6d_warp.sparse.ops import lift_features
+from sdt6d_warp.sparse.ops import lift_features, voxel_centers
 
 
 def scene(rng, n, batch_count=2, centre=(-0.31, 0.12, -1.07), spread=0.06):
@@ -89,6 +89,22 @@ def test_voxelize_centroid_offset_for_the_sdf_input(device):
         np.testing.assert_allclose(feats[i, 0], phi[rows, 0].mean(), atol=1e-6)
         np.testing.assert_allclose(feats[i, 1:], (p64[rows].mean(0) - centre) / vs, atol=1e-5)
     assert np.all(feats[:, 1:] >= -0.5 - 1e-6) and np.all(feats[:, 1:] < 0.5 + 1e-6)
+
+
+def test_voxel_centers_lie_in_their_points_voxels(device):
+    rng = np.random.default_rng(14)
+    points, batch = scene(rng, 1000)
+    vs = 0.01
+    t, p2v, origin = voxelize(torch.tensor(points, device=device), None, vs, batch=torch.tensor(batch, device=device))
+    centres = to_np(voxel_centers(t))
+    want = to_np(origin)[batch] + (np.floor((points - to_np(origin)[batch]) / vs) + 0.5) * vs
+    np.testing.assert_allclose(centres[to_np(p2v)], want, rtol=0, atol=1e-12)
+    assert np.all(np.abs(centres[to_np(p2v)] - points) <= vs / 2 + 1e-12)
+    coarse, f2c = coarsen(t, 4)  # the coarse grid shares the origin: its centres are 4x apart
+    np.testing.assert_allclose(to_np(voxel_centers(coarse))[to_np(f2c)] - centres,
+                               np.zeros_like(centres), atol=1.5 * vs + 1e-12)  # (4 - 1) / 2 fine voxels
+    with pytest.raises(ValueError, match="metric frame"):
+        voxel_centers(SparseTensor(t.features, t.indices, t.spatial_shape, 2))
 
 
 def test_negative_coordinates_use_floor_not_truncation(device):

@@ -11,13 +11,16 @@ The bookkeeping around the sparse convolutions of SDT-6D (paper Sec. 3.2-3.5):
   window_partition  non-overlapping cubic windows (optionally shifted) for window self-attention
                     (Sec. 3.5, SphereFormer style): window id per voxel, sorted order, offsets
 
-All four are one sort-and-segment pattern (kernels/sparse_ops.py): each element gets the 64-bit
-hash-table key of kernels/hashmap.py (batch, x, y, z), a stable radix sort orders the elements by
-key, and group heads are prefix-summed into dense ids. So voxels, coarse voxels and windows are
-numbered in (batch, x, y, z) lexicographic order, members of a group stay in input order, and
-batches never share a group. Results are identical run to run and across devices; per-group
-reductions walk their members in that order with float64 accumulation (no float atomics), and
-their gradients are hand-written (mean: grad / count to every member; max: grad to the arg-max).
+voxelize, coarsen and window_partition are one sort-and-segment pattern (kernels/sparse_ops.py):
+each element gets a 64-bit grid key (mixed radix over batch and the grid's x, y, z extents), a
+stable radix sort over just the key's bits orders the elements, and group heads are prefix-summed
+into dense ids. So voxels, coarse voxels and windows are numbered in (batch, x, y, z)
+lexicographic order, members of a group stay in input order, and batches never share a group.
+Results are identical run to run and across devices; per-group reductions walk their members in
+that order with float64 accumulation (no float atomics), and their gradients are hand-written
+(mean: grad / count to every member; max: grad to the arg-max member). lift looks the fine voxels'
+parent sites up in the project's voxel hash table (kernels/hashmap.py) built over the coarse
+sites, so the coarse set may be any SparseTensor (a subset, or the output of convolutions).
 
 Grid convention (spconv's SparseConvTensor): indices [batch, x, y, z] int32, non-negative sites.
 Site v of a grid with `voxel_size` s and `origin` o covers [o + v s, o + (v + 1) s) per axis, centre
@@ -47,7 +50,7 @@ SITE_MAX = (1 << 17) - 1
 VOXEL_REDUCTIONS = ("mean", "max", "first")
 POOL_REDUCTIONS = ("mean", "max")
 
-__all__ = ["voxelize", "coarsen", "lift", "lift_features", "window_partition", "WindowPartition"]
+__all__ = ["voxelize", "voxel_centers", "coarsen", "lift", "lift_features", "window_partition", "WindowPartition"]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -194,7 +197,7 @@ def _as_tensor(x, name: str, device: torch.device | None = None) -> torch.Tensor
         return wp.to_torch(x)
     try:
         return torch.as_tensor(np.asarray(x), device=device)
-    except Exception as exc:  # pragma: no cover - message path
+    except Exception as exc:
         raise TypeError(f"{name} must be a torch tensor or an array, got {type(x).__name__}") from exc
 
 
@@ -325,6 +328,21 @@ def voxelize(
     tensor = SparseTensor(voxel_features, groups.coords, spatial_shape, batch_size,
                           voxel_size=voxel_size, origin=origin_t)
     return tensor, groups.group_of_row.long(), origin_t
+
+
+def voxel_centers(x: SparseTensor) -> torch.Tensor:
+    """(N, 3) float64 world coordinates of the voxel centres, origin[batch] + (v + 0.5) * voxel_size
+    (origin (3,) or (B, 3)); e.g. the query points of nearest-surface targets."""
+    _check_sparse(x, "x")
+    if x.voxel_size is None or x.origin is None:
+        raise ValueError("x has no metric frame: voxel_size and origin must be set (voxelize sets them)")
+    origin = _as_tensor(x.origin, "x.origin").to(device=x.device, dtype=torch.float64)
+    if origin.shape == (3,):
+        origin = origin.expand(x.batch_size, 3)
+    elif origin.shape != (x.batch_size, 3):
+        raise ValueError(f"x.origin must have shape (3,) or ({x.batch_size}, 3), got {tuple(origin.shape)}")
+    sites = x.indices.long()
+    return origin[sites[:, 0]] + (sites[:, 1:].double() + 0.5) * float(x.voxel_size)
 
 
 def _origin(points64: torch.Tensor, batch_ids: torch.Tensor, batch_size: int, voxel_size: float, origin,
