@@ -22,6 +22,9 @@ _EXPORTS = {
     "coarsen": ".ops",
     "lift": ".ops",
     "window_partition": ".ops",
+    "WindowPartition": ".ops",
+    "lift_features": ".ops",
+    "voxel_centers": ".ops",
     "nearest_surface": "sdt6d_warp.nearest",
 }
 
