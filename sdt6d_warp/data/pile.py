@@ -1,11 +1,12 @@
 """Piles of parts in an open bin, settled without a physics engine.
 
-Parts are dropped one at a time. Each gets a resting-like orientation (one of its stable poses on
+Parts are dropped one at a time. Each of a few candidate poses gets a resting-like orientation (one of its stable poses on
 a plane, from trimesh, tilted a little and turned about z; a share of fully random orientations
 adds variety), a random xy that keeps its footprint inside the bin, and a start height above
 everything placed so far. It is then lowered along -z until it just touches the bin floor or a
 part below it (kernels/synth_pile.py: the smallest vertical ray distance between its surface
-samples and the settled pile, and between the pile's samples and its own mesh). Parts therefore
+samples and the settled pile, and between the pile's samples and its own mesh); the candidate
+that ends lowest is kept. Parts therefore
 never overlap by more than what falls between surface samples, and every part rests on a support.
 
 Everything after the class meshes are uploaded runs on the device with two launches per part and
@@ -27,8 +28,8 @@ from .parts import PartLibrary
 class BinSpec:
     """Open box, metres: inner floor size (x, y), wall height above the floor, wall thickness."""
 
-    inner_size: tuple = (0.34, 0.26)
-    height: float = 0.12
+    inner_size: tuple = (0.26, 0.19)
+    height: float = 0.11
     wall: float = 0.012
 
     def mesh(self):
@@ -135,10 +136,15 @@ class PileBuilder:
     samples_per_part: surface samples per part used for contact (vertices and sharp edges first).
     random_orientation_share: fraction of parts given a uniformly random orientation instead of
         a tilted stable pose.
+    heap_share: fraction of parts dropped at a normally distributed xy around the bin centre
+        (the rest uniformly over the floor), so that piles heap up.
+    candidates: poses tried per part in the same launch; the one that ends lowest is kept, the
+        way a poured part rolls into a gap rather than balancing on top of the heap.
     """
 
     def __init__(self, library: PartLibrary | None = None, bin_spec: BinSpec = BinSpec(), device: str = "cpu",
-                 samples_per_part: int = 2048, random_orientation_share: float = 0.25, max_tilt_deg: float = 12.0):
+                 samples_per_part: int = 2048, random_orientation_share: float = 0.15, max_tilt_deg: float = 12.0,
+                 heap_share: float = 0.5, candidates: int = 6):
         init_warp()
         self.device = normalize_device(device)
         self.library = library if library is not None else PartLibrary()
@@ -146,6 +152,10 @@ class PileBuilder:
         self.samples_per_part = int(samples_per_part)
         self.random_orientation_share = float(random_orientation_share)
         self.max_tilt = np.radians(max_tilt_deg)
+        self.heap_share = float(heap_share)
+        if int(candidates) < 1:
+            raise ValueError(f"candidates must be >= 1, got {candidates}")
+        self.candidates = int(candidates)
         rng = np.random.default_rng(12345)  # fixed: the contact samples are part of the library
         self._points, self._indices, self._meshes, self._samples = [], [], [], []
         self._hulls, self._radii, self._stable = [], [], []
@@ -200,25 +210,32 @@ class PileBuilder:
         class_index = np.asarray(class_index, dtype=np.int64)
         if class_index.shape != (n,) or class_index.min() < 0 or class_index.max() >= len(self.library):
             raise ValueError(f"class_index must be {n} indices into the library of {len(self.library)} parts")
-        R = self._orientations(rng, class_index)
+        K = self.candidates
+        cand_class = np.repeat(class_index, K)
+        R = self._orientations(rng, cand_class)
         L, W = self.bin_spec.inner_size
         margin = 1e-4
-        t = np.empty((n, 3))
+        t = np.empty((n * K, 3))
         height = self.bin_spec.height
-        diam = [2 * r for r in self._radii]
         for i in range(n):
-            hull = self._hulls[class_index[i]] @ R[i].T
-            lo, hi = hull.min(0), hull.max(0)
-            x_range = (-L / 2 - lo[0] + margin, L / 2 - hi[0] - margin)
-            y_range = (-W / 2 - lo[1] + margin, W / 2 - hi[1] - margin)
-            if x_range[0] > x_range[1] or y_range[0] > y_range[1]:
-                name = self.library.parts[class_index[i]].name
-                raise ValueError(f"part {name!r} does not fit the bin's inner size {self.bin_spec.inner_size}")
-            t[i, 0] = rng.uniform(*x_range)
-            t[i, 1] = rng.uniform(*y_range)
-            t[i, 2] = height + 0.01 - lo[2]
-            height += diam[class_index[i]]
-        max_drop = t[:, 2] + 1.0
+            for j in range(i * K, (i + 1) * K):
+                hull = self._hulls[cand_class[j]] @ R[j].T
+                lo, hi = hull.min(0), hull.max(0)
+                x_range = (-L / 2 - lo[0] + margin, L / 2 - hi[0] - margin)
+                y_range = (-W / 2 - lo[1] + margin, W / 2 - hi[1] - margin)
+                if x_range[0] > x_range[1] or y_range[0] > y_range[1]:
+                    name = self.library.parts[cand_class[j]].name
+                    raise ValueError(f"part {name!r} does not fit the bin's inner size {self.bin_spec.inner_size}")
+                if rng.random() < self.heap_share:
+                    # heaped: parts poured near the middle pile up on each other
+                    t[j, 0] = np.clip(rng.normal(0.0, 0.18 * L), *x_range)
+                    t[j, 1] = np.clip(rng.normal(0.0, 0.18 * W), *y_range)
+                else:
+                    t[j, 0] = rng.uniform(*x_range)
+                    t[j, 1] = rng.uniform(*y_range)
+                t[j, 2] = height + 0.01 - lo[2]
+            height += 2 * self._radii[class_index[i]]
+        max_drop = t[:, 2].reshape(n, K).max(1) + 1.0
 
         S = self.samples_per_part
         dev = self.device
@@ -227,19 +244,22 @@ class PileBuilder:
         settled_t = wp.zeros(n, dtype=wp.vec3, device=dev)
         settled_radius = wp.zeros(n, dtype=wp.float32, device=dev)
         settled_points = wp.zeros(n * S, dtype=wp.vec3, device=dev)
-        drop = wp.array(max_drop.astype(np.float32), dtype=wp.float32, device=dev)
+        cand_R = wp.array(R.astype(np.float32), dtype=wp.mat33, device=dev)
+        cand_t = wp.array(t.astype(np.float32), dtype=wp.vec3, device=dev)
+        drop = wp.array(np.repeat(max_drop, K).astype(np.float32), dtype=wp.float32, device=dev)
         for i in range(n):
             k = int(class_index[i])
-            common = [self._meshes[k].id, wp.mat33(*R[i].astype(np.float32).reshape(-1)), wp.vec3(*t[i].astype(np.float32)),
-                      self._radii[k], self._samples[k]]
-            wp.launch(_k.drop_distance, dim=S + i * S, device=dev,
-                      inputs=common + [i, settled_mesh, settled_R, settled_t, settled_radius, settled_points, i * S,
-                                       self.bin_mesh.id, float(max_drop[i]), i],
-                      outputs=[drop])
-            wp.launch(_k.place_part, dim=S, device=dev, inputs=common + [drop, i],
+            part = [self._meshes[k].id, self._radii[k], self._samples[k],
+                    cand_R[i * K:(i + 1) * K], cand_t[i * K:(i + 1) * K]]
+            drops = drop[i * K:(i + 1) * K]
+            wp.launch(_k.drop_distance, dim=K * (S + i * S), device=dev,
+                      inputs=part + [i, settled_mesh, settled_R, settled_t, settled_radius, settled_points, i * S,
+                                     self.bin_mesh.id, float(max_drop[i])],
+                      outputs=[drops])
+            wp.launch(_k.place_part, dim=S, device=dev, inputs=part + [drops, i],
                       outputs=[settled_mesh, settled_R, settled_t, settled_radius, settled_points])
         poses = np.tile(np.eye(4), (n, 1, 1))
-        poses[:, :3, :3] = R
+        poses[:, :3, :3] = settled_R.numpy()
         poses[:, :3, 3] = settled_t.numpy()
         obj_ids = np.array([self.library.parts[k].obj_id for k in class_index], dtype=np.int64)
         return Pile(class_index, obj_ids, poses)

@@ -80,6 +80,21 @@ class MeshScene:
         self.face_instance = wp.array(face_instance.astype(np.int32), dtype=wp.int32, device=self.device)
         self.mesh = wp.Mesh(points=self.points, indices=self.indices)
 
+    @classmethod
+    def from_warp(cls, points: wp.array, indices: wp.array, face_instance: wp.array) -> "MeshScene":
+        """Wrap Warp arrays already on one device (vec3 points, flat int32 indices, int32 per
+        face) without copying them through the host."""
+        if not (points.device == indices.device == face_instance.device):
+            raise ValueError("points, indices and face_instance must live on one device")
+        if indices.shape[0] != 3 * face_instance.shape[0]:
+            raise ValueError(f"indices hold {indices.shape[0] // 3} faces, face_instance {face_instance.shape[0]}")
+        self = cls.__new__(cls)
+        self.device = str(points.device)
+        self.points, self.indices, self.face_instance = points, indices, face_instance
+        self.num_vertices, self.num_faces = points.shape[0], face_instance.shape[0]
+        self.mesh = wp.Mesh(points=points, indices=indices)
+        return self
+
 
 @dataclass
 class RenderedViews:
