@@ -10,7 +10,8 @@ Per pixel of the flat buffer (layout of kernels/raycast.py), from the clean z-de
     position hits the scene (the projector cannot light it);
   * noise: Gaussian with sigma = (noise_base + noise_quadratic * z^2) / sqrt(max(cos, 0.1)),
     growing with distance as triangulation error does;
-  * quantisation to multiples of `step` metres (the BOP depth_scale); 0 = invalid.
+  * quantisation to uint16 counts of depth_scale_mm (the BOP depth_scale); 0 = invalid, and so is
+    a depth beyond 65535 counts (it could not be stored).
 Random numbers come from wp.rand_init(seed, pixel), so the output is deterministic per seed.
 """
 import warp as wp
@@ -37,7 +38,7 @@ def apply_sensor(
     edge_dropout: float,
     noise_base: float,
     noise_quadratic: float,
-    step: float,
+    depth_scale_mm: wp.float64,
     seed: int,
     depth: wp.array[wp.float32],
 ):
@@ -86,7 +87,10 @@ def apply_sensor(
         return
     sigma = (noise_base + noise_quadratic * z * z) / wp.sqrt(wp.max(cs, 0.1))
     noisy = z + sigma * wp.randn(state)
-    q = wp.round(noisy / step) * step
-    if q <= 0.0:
-        q = 0.0
-    depth[pixel] = q
+    # the value a BOP file of this depth_scale holds, converted back exactly as
+    # sample.depth_from_bop does (float64 counts * scale / 1000), so files round-trip bit for bit
+    counts = wp.round(wp.float64(noisy) * wp.float64(1000.0) / depth_scale_mm)
+    if counts <= wp.float64(0.0) or counts > wp.float64(65535.0):
+        depth[pixel] = 0.0
+    else:
+        depth[pixel] = wp.float32(counts * depth_scale_mm / wp.float64(1000.0))

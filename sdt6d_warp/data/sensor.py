@@ -16,7 +16,6 @@ import warp as wp
 
 from ..kernels import synth_sensor as _k
 from .render import MeshScene, RenderedViews, camera_arrays
-from .sample import mm_to_m
 
 
 @dataclass(frozen=True)
@@ -57,7 +56,7 @@ class SensorModel:
                     cams["origins"], proj, scene.mesh.id,
                     float(np.cos(np.radians(self.grazing_hard_deg))), float(np.cos(np.radians(self.grazing_soft_deg))),
                     float(self.edge_jump), float(self.edge_dropout), float(self.noise_base), float(self.noise_quadratic),
-                    float(mm_to_m(self.depth_scale)), int(seed) & 0x7FFFFFFF],
+                    wp.float64(self.depth_scale), int(seed) & 0x7FFFFFFF],
             outputs=[out],
         )
         return out

@@ -221,10 +221,8 @@ def write_png(path: Path, image: np.ndarray):
     from PIL import Image
 
     image = np.ascontiguousarray(image)
-    if image.dtype == np.uint16:
-        pil = Image.fromarray(image, mode="I;16") if hasattr(Image, "fromarray") else None
-    elif image.dtype == np.uint8:
-        pil = Image.fromarray(image)
+    if image.dtype in (np.uint16, np.uint8):
+        pil = Image.fromarray(image)  # uint16 -> mode I;16, a 16-bit greyscale PNG
     else:
         raise ValueError(f"write_png supports uint8 and uint16 images, got {image.dtype} for {path}")
     buf = io.BytesIO()
