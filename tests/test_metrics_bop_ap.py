@@ -302,7 +302,7 @@ def toolkit_reference(ests, gt, models, mm_per_unit=1000.0):
     return final
 
 
-def test_matches_toolkit_structured_reference():
+def test_matches_toolkit_structured_reference(device):
     rng = np.random.default_rng(11)
     syms_1 = symmetry_transformations({"symmetries_continuous": [{"axis": [0, 0, 1], "offset": [0, 0, 0]}]}, 0.5)
     syms_2 = symmetry_transformations({"symmetries_discrete": [[-1, 0, 0, 0, 0, -1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]]})
@@ -325,7 +325,7 @@ def test_matches_toolkit_structured_reference():
                 ests.append(PoseEstimate(0, im, g.obj_id, float(rng.integers(1, 6)) / 5, Rn, g.t + noise))
         ests.append(PoseEstimate(0, im, 1, 0.33, I3, np.array([0.0, 0.0, 1.0])))
     want = toolkit_reference(ests, gt, models)
-    got = evaluate_bop24(ests, gt, models, device="cpu")
+    got = evaluate_bop24(ests, gt, models, device=device)
     assert got["num_estimates"] == len(ests)
     for et in BOP24_ERROR_TYPES:
         for o, ap in want[et.name].items():

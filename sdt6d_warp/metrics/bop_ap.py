@@ -71,7 +71,9 @@ BOP24_ERROR_TYPES = (
 @dataclass
 class EvalModel:
     """An object model as the metrics need it: points (models_eval vertices when the dataset has
-    them), diameter and symmetry transformations, all in one length unit."""
+    them), diameter and symmetry transformations, all in one length unit. The toolkit takes the
+    diameter and symmetries from the models_info.json next to the points it uses (models_eval/
+    when present); the diameter both normalises MSSD and sets the early-out distance."""
     pts: np.ndarray
     diameter: float
     syms: list

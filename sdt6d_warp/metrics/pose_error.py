@@ -79,6 +79,14 @@ def _poses(R: Any, t: Any, which: str, dtype, device) -> tuple[torch.Tensor, tor
     return Rt, tt
 
 
+def _pose_pairs(R_est, t_est, R_gt, t_gt, dtype, device):
+    R_e, t_e = _poses(R_est, t_est, "est", dtype, device)
+    R_g, t_g = _poses(R_gt, t_gt, "gt", dtype, device)
+    if R_e.shape[0] != R_g.shape[0]:
+        raise ValueError(f"R_est/R_gt: expected the same number of poses, got {R_e.shape[0]} and {R_g.shape[0]}")
+    return R_e, t_e, R_g, t_g
+
+
 def _points(pts: Any, dtype, device) -> torch.Tensor:
     p = _tensor(pts, "pts", dtype, device)
     if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] == 0:
@@ -147,28 +155,35 @@ def _sym_min_max(R_e, t_e, R_g, t_g, pts, Rs, ts, K, chunk_elems) -> torch.Tenso
     if B == 0:
         return out
     x_t = pts.T.contiguous()                                               # (3, n)
-    n_chunk = _chunk(n, 6 * S, chunk_elems) if 6 * S * n > chunk_elems else n
+    # split the symmetries first and the points only when a single symmetry's points overflow
+    n_chunk = _chunk(n, 6, chunk_elems)
     s_chunk = _chunk(S, 6 * n_chunk, chunk_elems)
     b_chunk = _chunk(B, 6 * n_chunk * s_chunk, chunk_elems)
     for b0 in range(0, B, b_chunk):
         b1 = min(B, b0 + b_chunk)
+        b = b1 - b0
         Re, te, Rg, tg = R_e[b0:b1], t_e[b0:b1], R_g[b0:b1], t_g[b0:b1]
         # ground-truth poses composed with each symmetry, as the toolkit: R_g R_s, R_g t_s + t_g
         R_gs = torch.matmul(Rg[:, None], Rs[None])                             # (b, S, 3, 3)
         t_gs = torch.matmul(Rg[:, None], ts[None, :, :, None])[..., 0] + tg[:, None, :]   # (b, S, 3)
-        best = torch.full((b1 - b0,), float("inf"), dtype=pts.dtype, device=pts.device)
+        if K is not None:
+            # K (R x + t) = (K R) x + K t: the intrinsics folded into the poses, so that each chunk
+            # is one plain matrix product with the points
+            Kb = K[b0:b1]
+            Re, te = torch.matmul(Kb, Re), torch.matmul(Kb, te[..., None])[..., 0]
+            R_gs, t_gs = torch.matmul(Kb[:, None], R_gs), torch.matmul(Kb[:, None], t_gs[..., None])[..., 0]
+        best = torch.full((b,), float("inf"), dtype=pts.dtype, device=pts.device)
         for s0 in range(0, S, s_chunk):
             s1 = min(S, s0 + s_chunk)
-            worst = torch.zeros((b1 - b0, s1 - s0), dtype=pts.dtype, device=pts.device)
+            A = R_gs[:, s0:s1].reshape(-1, 3)                                      # (b s 3, 3)
+            worst = torch.zeros((b, s1 - s0), dtype=pts.dtype, device=pts.device)
             for n0 in range(0, n, n_chunk):
                 x = x_t[:, n0:n0 + n_chunk]                                        # (3, m)
-                est = torch.matmul(Re, x) + te[:, :, None]                         # (b, 3, m)
-                gt = torch.matmul(R_gs[:, s0:s1], x) + t_gs[:, s0:s1, :, None]     # (b, s, 3, m)
+                m = x.shape[1]
+                est = (Re.reshape(-1, 3) @ x).view(b, 3, m) + te[:, :, None]       # (b, 3, m)
+                gt = (A @ x).view(b, s1 - s0, 3, m) + t_gs[:, s0:s1, :, None]      # (b, s, 3, m)
                 if K is not None:
-                    Kb = K[b0:b1]
-                    est = torch.matmul(Kb, est)
                     est = est[:, :2] / est[:, 2:3]
-                    gt = torch.matmul(Kb[:, None], gt)
                     gt = gt[:, :, :2] / gt[:, :, 2:3]
                 d2 = (gt - est[:, None]).square_().sum(dim=2)                     # (b, s, m)
                 worst = torch.maximum(worst, d2.amax(dim=-1))
@@ -185,10 +200,7 @@ def mssd_batch(R_est, t_est, R_gt, t_gt, pts, syms=None, *, early_out_diameter: 
     evaluated (the BOP evaluator's rule; the diameter in the same units).
     """
     dev = _pick_device(device, R_est, pts)
-    R_e, t_e = _poses(R_est, t_est, "est", dtype, dev)
-    R_g, t_g = _poses(R_gt, t_gt, "gt", dtype, dev)
-    if R_e.shape[0] != R_g.shape[0]:
-        raise ValueError(f"R_est/R_gt: expected the same number of poses, got {R_e.shape[0]} and {R_g.shape[0]}")
+    R_e, t_e, R_g, t_g = _pose_pairs(R_est, t_est, R_gt, t_gt, dtype, dev)
     x = _points(pts, dtype, dev)
     Rs, ts = _symmetries(syms, dtype, dev)
     chunk_elems = _chunk_limit(chunk_elems, dev)
@@ -206,10 +218,7 @@ def mspd_batch(R_est, t_est, R_gt, t_gt, K, pts, syms=None, *, device=None, dtyp
                chunk_elems: int | None = DEFAULT_CHUNK_ELEMS):
     """MSPD of B pose pairs against one model; (B,) errors in pixels. K: (3, 3) or (B, 3, 3)."""
     dev = _pick_device(device, R_est, pts)
-    R_e, t_e = _poses(R_est, t_est, "est", dtype, dev)
-    R_g, t_g = _poses(R_gt, t_gt, "gt", dtype, dev)
-    if R_e.shape[0] != R_g.shape[0]:
-        raise ValueError(f"R_est/R_gt: expected the same number of poses, got {R_e.shape[0]} and {R_g.shape[0]}")
+    R_e, t_e, R_g, t_g = _pose_pairs(R_est, t_est, R_gt, t_gt, dtype, dev)
     Kb = _intrinsics(K, R_e.shape[0], dtype, dev)
     x = _points(pts, dtype, dev)
     Rs, ts = _symmetries(syms, dtype, dev)
@@ -223,10 +232,7 @@ def add_batch(R_est, t_est, R_gt, t_gt, pts, *, device=None, dtype: torch.dtype 
               chunk_elems: int | None = DEFAULT_CHUNK_ELEMS):
     """ADD of B pose pairs against one model; (B,) mean point distances."""
     dev = _pick_device(device, R_est, pts)
-    R_e, t_e = _poses(R_est, t_est, "est", dtype, dev)
-    R_g, t_g = _poses(R_gt, t_gt, "gt", dtype, dev)
-    if R_e.shape[0] != R_g.shape[0]:
-        raise ValueError(f"R_est/R_gt: expected the same number of poses, got {R_e.shape[0]} and {R_g.shape[0]}")
+    R_e, t_e, R_g, t_g = _pose_pairs(R_est, t_est, R_gt, t_gt, dtype, dev)
     x = _points(pts, dtype, dev)
     B, n = R_e.shape[0], x.shape[0]
     chunk_elems = _chunk_limit(chunk_elems, dev)
@@ -257,10 +263,7 @@ def adi_batch(R_est, t_est, R_gt, t_gt, pts, *, device=None, dtype: torch.dtype 
     if method == "kdtree" or (method == "auto" and _pick_device(device, R_est, pts).type == "cpu" and _cKDTree() is not None):
         return _adi_kdtree(R_est, t_est, R_gt, t_gt, pts, dtype)
     dev = _pick_device(device, R_est, pts)
-    R_e, t_e = _poses(R_est, t_est, "est", dtype, dev)
-    R_g, t_g = _poses(R_gt, t_gt, "gt", dtype, dev)
-    if R_e.shape[0] != R_g.shape[0]:
-        raise ValueError(f"R_est/R_gt: expected the same number of poses, got {R_e.shape[0]} and {R_g.shape[0]}")
+    R_e, t_e, R_g, t_g = _pose_pairs(R_est, t_est, R_gt, t_gt, dtype, dev)
     x = _points(pts, dtype, dev)
     B, n = R_e.shape[0], x.shape[0]
     chunk_elems = _chunk_limit(chunk_elems, dev)
@@ -295,10 +298,7 @@ def _adi_kdtree(R_est, t_est, R_gt, t_gt, pts, dtype):
     if tree_cls is None:
         raise ImportError("adi_batch(method='kdtree') needs scipy")
     cpu = torch.device("cpu")
-    R_e, t_e = _poses(R_est, t_est, "est", torch.float64, cpu)
-    R_g, t_g = _poses(R_gt, t_gt, "gt", torch.float64, cpu)
-    if R_e.shape[0] != R_g.shape[0]:
-        raise ValueError(f"R_est/R_gt: expected the same number of poses, got {R_e.shape[0]} and {R_g.shape[0]}")
+    R_e, t_e, R_g, t_g = _pose_pairs(R_est, t_est, R_gt, t_gt, torch.float64, cpu)
     x = _points(pts, torch.float64, cpu).numpy()
     Re, te, Rg, tg = (a.numpy() for a in (R_e, t_e, R_g, t_g))
     out = np.empty(Re.shape[0])
