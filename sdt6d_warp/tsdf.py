@@ -445,12 +445,15 @@ class SparseTSDF:
         return self._num_blocks
 
     def reset(self) -> None:
-        """Forget every block and observation; buffers are kept."""
+        """Forget every block and observation; buffers are kept (only the used part is cleared)."""
+        used = min(int(self.table.counter.numpy()[0]), self.max_blocks)
+        n = used * self.block_resolution ** 3
         with wp.ScopedDevice(self.device):
             self.table.reset()
-            self._tsdf.zero_()
-            self._weight.zero_()
-            self._block_stamp.fill_(-1)
+            if n:
+                self._tsdf[:n].zero_()
+                self._weight[:n].zero_()
+                self._block_stamp[:used].fill_(-1)
             self._slot_stamp.fill_(-1)
             self._range_errors.zero_()
         self._num_blocks = 0
