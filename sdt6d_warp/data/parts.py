@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .sample import m_to_mm
+from .symmetry import rotation_about_axis
 
 
 @dataclass
@@ -76,13 +77,6 @@ class Part:
 
 # --- elementary constructions -----------------------------------------------------------------
 
-def _rot(axis, angle) -> np.ndarray:
-    a = np.asarray(axis, dtype=np.float64)
-    a = a / np.linalg.norm(a)
-    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
-    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * (K @ K)
-
-
 def _rigid(R, t=(0.0, 0.0, 0.0)) -> np.ndarray:
     T = np.eye(4)
     T[:3, :3] = R
@@ -92,7 +86,7 @@ def _rigid(R, t=(0.0, 0.0, 0.0)) -> np.ndarray:
 
 def _rotation_about_line(axis, point, angle) -> np.ndarray:
     """Rotation by `angle` about the line through `point` along `axis` (x -> R (x - p) + p)."""
-    R = _rot(axis, angle)
+    R = rotation_about_axis(angle, axis)
     p = np.asarray(point, dtype=np.float64)
     return _rigid(R, p - R @ p)
 
