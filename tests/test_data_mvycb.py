@@ -2,8 +2,9 @@
 ray-angle correction, class names, segmentation masks."""
 import numpy as np
 import pytest
-import yaml
 from PIL import Image
+
+yaml = pytest.importorskip("yaml")  # PyYAML reads the SymMovCam pose files
 
 from sdt6d_warp.data.mvycb import BLENDER_TO_OPENCV, MvYcbDataset, MvYcbFormatError, symmovcam_intrinsics
 
