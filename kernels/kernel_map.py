@@ -13,6 +13,9 @@ o through offset (a, b, c) when i = o * stride - padding + (a, b, c) * dilation 
 submanifold conv uses stride 1 and padding (kernel // 2) * dilation with output sites equal to
 the input sites, which makes its centre offset the identity.
 
+Threads take `offsets_per_thread` consecutive offsets: all of them on the CPU (whose backend
+runs threads as a serial loop, so fewer, longer threads cost less), one on CUDA.
+
 Strided maps run count-free: candidate output keys are inserted into a hash table sized by an
 exact upper bound, the distinct keys are sorted (uint64 radix sort, so the output order is the
 lexicographic (batch, x, y, z) order, independent of scheduling), and the sorted rank becomes
@@ -66,20 +69,34 @@ def subm_neighbors_kernel(
     coords: wp.array2d(dtype=wp.int32),
     ksize: wp.vec3i,
     dilation: wp.vec3i,
+    offsets_per_thread: int,
     table_keys: wp.array(dtype=wp.uint64),
     table_values: wp.array(dtype=wp.int32),
     nbr_out: wp.array2d(dtype=wp.int32),
     nbr_in: wp.array2d(dtype=wp.int32),
 ):
-    o, k = wp.tid()
-    off = offset_of(k, ksize)
-    x = coords[o, 1] + (off[0] - ksize[0] / 2) * dilation[0]
-    y = coords[o, 2] + (off[1] - ksize[1] / 2) * dilation[1]
-    z = coords[o, 3] + (off[2] - ksize[2] / 2) * dilation[2]
-    i = hash_lookup(table_keys, table_values, pack_key(coords[o, 0], x, y, z))
-    nbr_out[o, k] = i
-    if i >= 0:
-        nbr_in[i, k] = o
+    """Looks up only the offsets before the centre: a pair (o <- i, k) is also the pair
+    (i <- o, K-1-k), so each thread fills four entries. Both tables start at -1."""
+    o, chunk = wp.tid()
+    kv = nbr_out.shape[1]
+    half = kv / 2
+    b = coords[o, 0]
+    cx = coords[o, 1] - (ksize[0] / 2) * dilation[0]
+    cy = coords[o, 2] - (ksize[1] / 2) * dilation[1]
+    cz = coords[o, 3] - (ksize[2] / 2) * dilation[2]
+    k0 = chunk * offsets_per_thread
+    if k0 == 0:
+        nbr_out[o, half] = o
+        nbr_in[o, half] = o
+    for k in range(k0, wp.min(k0 + offsets_per_thread, half)):
+        off = offset_of(k, ksize)
+        key = pack_key(b, cx + off[0] * dilation[0], cy + off[1] * dilation[1], cz + off[2] * dilation[2])
+        i = hash_lookup(table_keys, table_values, key)
+        if i >= 0:
+            nbr_out[o, k] = i
+            nbr_in[i, k] = o
+            nbr_out[i, kv - 1 - k] = o
+            nbr_in[o, kv - 1 - k] = i
 
 
 @wp.func
@@ -103,17 +120,21 @@ def conv_candidates_kernel(
     dilation: wp.vec3i,
     out_shape: wp.vec3i,
     max_entries: int,
+    offsets_per_thread: int,
     out_keys: wp.array(dtype=wp.uint64),
     out_values: wp.array(dtype=wp.int32),
     out_status: wp.array(dtype=wp.int32),
 ):
-    i, k = wp.tid()
-    off = offset_of(k, ksize)
-    qx = conv_output_site(coords[i, 1], off[0], stride[0], padding[0], dilation[0], out_shape[0])
-    qy = conv_output_site(coords[i, 2], off[1], stride[1], padding[1], dilation[1], out_shape[1])
-    qz = conv_output_site(coords[i, 3], off[2], stride[2], padding[2], dilation[2], out_shape[2])
-    if qx >= 0 and qy >= 0 and qz >= 0:
-        hash_insert(out_keys, out_values, out_status, max_entries, pack_key(coords[i, 0], qx, qy, qz))
+    i, chunk = wp.tid()
+    kv = ksize[0] * ksize[1] * ksize[2]
+    k0 = chunk * offsets_per_thread
+    for k in range(k0, wp.min(k0 + offsets_per_thread, kv)):
+        off = offset_of(k, ksize)
+        qx = conv_output_site(coords[i, 1], off[0], stride[0], padding[0], dilation[0], out_shape[0])
+        qy = conv_output_site(coords[i, 2], off[1], stride[1], padding[1], dilation[1], out_shape[1])
+        qz = conv_output_site(coords[i, 3], off[2], stride[2], padding[2], dilation[2], out_shape[2])
+        if qx >= 0 and qy >= 0 and qz >= 0:
+            hash_insert(out_keys, out_values, out_status, max_entries, pack_key(coords[i, 0], qx, qy, qz))
 
 
 @wp.kernel
@@ -141,50 +162,62 @@ def conv_neighbors_kernel(
     stride: wp.vec3i,
     padding: wp.vec3i,
     dilation: wp.vec3i,
+    offsets_per_thread: int,
     table_keys: wp.array(dtype=wp.uint64),
     table_values: wp.array(dtype=wp.int32),
     nbr_out: wp.array2d(dtype=wp.int32),
     nbr_in: wp.array2d(dtype=wp.int32),
 ):
-    o, k = wp.tid()
-    off = offset_of(k, ksize)
-    x = out_coords[o, 1] * stride[0] - padding[0] + off[0] * dilation[0]
-    y = out_coords[o, 2] * stride[1] - padding[1] + off[1] * dilation[1]
-    z = out_coords[o, 3] * stride[2] - padding[2] + off[2] * dilation[2]
-    i = hash_lookup(table_keys, table_values, pack_key(out_coords[o, 0], x, y, z))
-    nbr_out[o, k] = i
-    if i >= 0:
-        nbr_in[i, k] = o
+    o, chunk = wp.tid()
+    k0 = chunk * offsets_per_thread
+    for k in range(k0, wp.min(k0 + offsets_per_thread, nbr_out.shape[1])):
+        off = offset_of(k, ksize)
+        x = out_coords[o, 1] * stride[0] - padding[0] + off[0] * dilation[0]
+        y = out_coords[o, 2] * stride[1] - padding[1] + off[1] * dilation[1]
+        z = out_coords[o, 3] * stride[2] - padding[2] + off[2] * dilation[2]
+        i = hash_lookup(table_keys, table_values, pack_key(out_coords[o, 0], x, y, z))
+        nbr_out[o, k] = i
+        if i >= 0:
+            nbr_in[i, k] = o
 
 
 @wp.kernel
-def pair_flags_kernel(nbr_out: wp.array2d(dtype=wp.int32), flags: wp.array(dtype=wp.int32)):
+def pair_flags_kernel(
+    nbr_out: wp.array2d(dtype=wp.int32),
+    offsets_per_thread: int,
+    flags: wp.array(dtype=wp.int32),
+):
     """Offset-major flags (k * N_out + o) of the valid (output, offset) entries, for the scan."""
-    o, k = wp.tid()
+    o, chunk = wp.tid()
     n = nbr_out.shape[0]
-    flags[k * n + o] = wp.where(nbr_out[o, k] >= 0, 1, 0)
+    k0 = chunk * offsets_per_thread
+    for k in range(k0, wp.min(k0 + offsets_per_thread, nbr_out.shape[1])):
+        flags[k * n + o] = wp.where(nbr_out[o, k] >= 0, 1, 0)
 
 
 @wp.kernel
 def pair_fill_kernel(
     nbr_out: wp.array2d(dtype=wp.int32),
     scan: wp.array(dtype=wp.int32),
+    offsets_per_thread: int,
     pair_in: wp.array(dtype=wp.int32),
     pair_out: wp.array(dtype=wp.int32),
     pos_out: wp.array2d(dtype=wp.int32),
     pos_in: wp.array2d(dtype=wp.int32),
 ):
     """Compact the map into pairs grouped by offset, ascending output row within an offset."""
-    o, k = wp.tid()
-    i = nbr_out[o, k]
-    if i >= 0:
-        p = scan[k * nbr_out.shape[0] + o] - 1
-        pair_in[p] = i
-        pair_out[p] = o
-        pos_out[o, k] = p
-        pos_in[i, k] = p
-    else:
-        pos_out[o, k] = -1
+    o, chunk = wp.tid()
+    k0 = chunk * offsets_per_thread
+    for k in range(k0, wp.min(k0 + offsets_per_thread, nbr_out.shape[1])):
+        i = nbr_out[o, k]
+        if i >= 0:
+            p = scan[k * nbr_out.shape[0] + o] - 1
+            pair_in[p] = i
+            pair_out[p] = o
+            pos_out[o, k] = p
+            pos_in[i, k] = p
+        else:
+            pos_out[o, k] = -1
 
 
 __all__ = [

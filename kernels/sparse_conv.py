@@ -1,13 +1,21 @@
-"""Gather and reduce kernels of the sparse convolution (sdt6d_warp.sparse.functional).
+"""Gather, scatter and reduce kernels of the sparse convolution (sdt6d_warp.sparse.functional).
 
 The dense products run in torch (cuBLAS / the CPU BLAS); these kernels move rows around them:
-  gather_rows_kernel  A[p] = X[idx[p]] (zero row where idx is -1): the per-pair operand
-  im2col_kernel       A[r, k*C:(k+1)*C] = X[nbr[row0 + r, k]]: the output-major operand
-  reduce_pairs_kernel Y[o] = bias + sum_k B[pos[o, k]]: sums the per-pair products of each site
-                      in offset order, with no atomics, so results are bitwise reproducible
-Feature rows are moved as raw 32- or 16-bit words, so one kernel serves float16, bfloat16,
-float32 and float64 features. The reduction accumulates in float32 (float64 for float64).
-Every overload is declared up front, so the module compiles once.
+  gather_rows_kernel   A[p] = X[idx[p]] (zero row where idx is -1): the per-pair operand
+  im2col_kernel        A[r, k*C:(k+1)*C] = X[nbr[row0 + r, k]]: the output-major operand
+  reduce_pairs_kernel  Y[o] = bias + sum_k B[pos[o, k]]: sums the per-pair products of each site
+                       in offset order
+  scatter_add_kernel   Y[idx[p]] += B[p] for the pairs of ONE offset, whose targets are distinct,
+                       so plain (non-atomic) adds are race-free; offsets run one after another
+None uses float atomics, so results are bitwise reproducible. Feature rows are gathered as raw
+words (64 bytes at a time on the CPU and 16 on CUDA where the row allows it, else 32 or 16
+bits), so one kernel serves float16, bfloat16, float32 and float64; sums accumulate in float32
+(float64 for float64), 4 or 16 channels at a time where the products already have the
+accumulation dtype.
+
+Each thread handles `width` consecutive words or channels of a row (the gather and scatter:
+of `rows` consecutive rows): whole rows, all in one thread, on the CPU (whose backend runs
+threads as a serial loop, so fewer, longer threads cost less); one element on CUDA (coalesced). Every overload is declared up front, so the module compiles once.
 """
 from typing import Any
 
@@ -15,15 +23,30 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
+# 64-byte rows move as one value on the CPU, where the compiler turns them into wide copies
+vec16i = wp.types.vector(length=16, dtype=wp.int32)
+vec16f = wp.types.vector(length=16, dtype=wp.float32)
+
 
 @wp.kernel
-def gather_rows_kernel(src: wp.array2d(dtype=Any), idx: wp.array(dtype=wp.int32), dst: wp.array2d(dtype=Any)):
-    p, w = wp.tid()
-    j = idx[p]
-    if j >= 0:
-        dst[p, w] = src[j, w]
-    else:
-        dst[p, w] = dst.dtype(0)
+def gather_rows_kernel(
+    src: wp.array2d(dtype=Any),
+    idx: wp.array(dtype=wp.int32),
+    rows: int,
+    width: int,
+    dst: wp.array2d(dtype=Any),
+):
+    block, chunk = wp.tid()
+    w0 = chunk * width
+    w1 = wp.min(w0 + width, dst.shape[1])
+    for p in range(block * rows, wp.min(block * rows + rows, dst.shape[0])):
+        j = idx[p]
+        if j >= 0:
+            for w in range(w0, w1):
+                dst[p, w] = src[j, w]
+        else:
+            for w in range(w0, w1):
+                dst[p, w] = dst.dtype(0)
 
 
 @wp.kernel
@@ -31,15 +54,20 @@ def im2col_kernel(
     src: wp.array2d(dtype=Any),
     nbr: wp.array2d(dtype=wp.int32),
     row0: int,
+    width: int,
     dst: wp.array2d(dtype=Any),
 ):
-    r, k, w = wp.tid()
+    r, k, chunk = wp.tid()
     j = nbr[row0 + r, k]
-    col = k * src.shape[1] + w
+    w0 = chunk * width
+    w1 = wp.min(w0 + width, src.shape[1])
+    col = k * src.shape[1]
     if j >= 0:
-        dst[r, col] = src[j, w]
+        for w in range(w0, w1):
+            dst[r, col + w] = src[j, w]
     else:
-        dst[r, col] = dst.dtype(0)
+        for w in range(w0, w1):
+            dst[r, col + w] = dst.dtype(0)
 
 
 @wp.kernel
@@ -48,24 +76,45 @@ def reduce_pairs_kernel(
     pos: wp.array2d(dtype=wp.int32),
     bias: wp.array(dtype=Any),
     has_bias: int,
+    width: int,
     out: wp.array2d(dtype=Any),
 ):
-    o, c = wp.tid()
-    acc = out.dtype(0.0)
-    if has_bias != 0:
-        acc = bias[c]
-    for k in range(pos.shape[1]):
-        p = pos[o, k]
-        if p >= 0:
-            acc += out.dtype(products[p, c])
-    out[o, c] = acc
+    o, chunk = wp.tid()
+    c0 = chunk * width
+    for c in range(c0, wp.min(c0 + width, out.shape[1])):
+        acc = out.dtype(0.0)
+        if has_bias != 0:
+            acc = bias[c]
+        for k in range(pos.shape[1]):
+            p = pos[o, k]
+            if p >= 0:
+                acc += out.dtype(products[p, c])
+        out[o, c] = acc
 
 
-for _word in (wp.int32, wp.int16):
+@wp.kernel
+def scatter_add_kernel(
+    src: wp.array2d(dtype=Any),
+    idx: wp.array(dtype=wp.int32),
+    rows: int,
+    width: int,
+    dst: wp.array2d(dtype=Any),
+):
+    block, chunk = wp.tid()
+    c0 = chunk * width
+    c1 = wp.min(c0 + width, dst.shape[1])
+    for p in range(block * rows, wp.min(block * rows + rows, src.shape[0])):
+        j = idx[p]
+        for c in range(c0, c1):
+            dst[j, c] = dst[j, c] + dst.dtype(src[p, c])
+
+
+for _word in (vec16i, wp.vec4i, wp.int32, wp.int16):
     wp.overload(gather_rows_kernel, {"src": wp.array2d(dtype=_word), "dst": wp.array2d(dtype=_word)})
     wp.overload(im2col_kernel, {"src": wp.array2d(dtype=_word), "dst": wp.array2d(dtype=_word)})
 
 for _prod, _acc in ((wp.float16, wp.float32), (wp.bfloat16, wp.float32), (wp.float32, wp.float32),
-                    (wp.float64, wp.float64)):
+                    (wp.float64, wp.float64), (wp.vec4f, wp.vec4f), (wp.vec4d, wp.vec4d), (vec16f, vec16f)):
     wp.overload(reduce_pairs_kernel, {"products": wp.array2d(dtype=_prod), "bias": wp.array(dtype=_acc),
                                       "out": wp.array2d(dtype=_acc)})
+    wp.overload(scatter_add_kernel, {"src": wp.array2d(dtype=_prod), "dst": wp.array2d(dtype=_acc)})

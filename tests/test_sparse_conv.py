@@ -42,7 +42,8 @@ def _grads(out, inputs, grad):
     return torch.autograd.grad(out, inputs, grad)
 
 
-def _check_against_dense(device, algo, idx, kmap, conv_dense, inverse=False, cin=CIN, cout=COUT, seed=0):
+def _check_against_dense(device, algo, idx, kmap, conv_dense, inverse=False, cin=CIN, cout=COUT, seed=0,
+                         dtype=torch.float64):
     g = torch.Generator().manual_seed(seed)
     n_in = kmap.num_out if inverse else kmap.num_in
     in_sites = kmap.out_indices if inverse else kmap.in_indices
@@ -51,16 +52,18 @@ def _check_against_dense(device, algo, idx, kmap, conv_dense, inverse=False, cin
     w = torch.randn(cout, *kmap.kernel_size, cin, generator=g, dtype=torch.float64)
     bias = torch.randn(cout, generator=g, dtype=torch.float64)
     x, w, bias = (t.requires_grad_(True) for t in (x, w, bias))
-    y = sparse_conv(x.to(device), w.to(device), bias.to(device), kmap, inverse=inverse, algo=algo)
+    y = sparse_conv(x.to(device, dtype), w.to(device, dtype), bias.to(device, dtype), kmap, inverse=inverse,
+                    algo=algo)
+    tol = 1e-10 if dtype == torch.float64 else 1e-4
     ref = _at(conv_dense(_dense(x, in_sites.cpu(), kmap.out_spatial_shape if inverse else kmap.in_spatial_shape),
                          w, bias), out_sites.cpu())
-    torch.testing.assert_close(y.cpu(), ref, atol=1e-10, rtol=1e-10)
+    torch.testing.assert_close(y.cpu().double(), ref, atol=tol, rtol=tol)
     grad = torch.randn(ref.shape, generator=g, dtype=torch.float64)
-    got = _grads(y, (x, w, bias), grad.to(device))
+    got = _grads(y, (x, w, bias), grad.to(device, dtype))
     want = _grads(ref, (x, w, bias), grad)
     for name, a, b in zip(("dX", "dW", "dbias"), got, want):
         assert b.abs().max() > 0, name
-        torch.testing.assert_close(a.cpu(), b, atol=1e-10, rtol=1e-10, msg=name)
+        torch.testing.assert_close(a.cpu().double(), b, atol=tol * 10, rtol=tol, msg=name)
 
 
 @pytest.mark.parametrize("algo", ALGORITHMS)
@@ -96,6 +99,21 @@ def test_inverse_conv_matches_conv_transpose3d(device, algo, ks, st, pad, dil):
     _check_against_dense(device, algo, idx, kmap, lambda d, w, b: F.conv_transpose3d(
         d, w.permute(4, 0, 1, 2, 3), b, stride=st, padding=pad, dilation=dil, output_padding=out_pad),
         inverse=True)
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+@pytest.mark.parametrize("cin,cout", [(16, 32), (4, 8), (32, 12)])
+def test_channel_layouts(device, algo, dtype, cin, cout):
+    # rows of 64 / 16 / 4 bytes take the vector paths of the gather, scatter and reduce kernels
+    idx = _sites(cin + cout)
+    kmap = build_subm_map(idx.to(device), SHAPE, BATCH, 3)
+    _check_against_dense(device, algo, idx, kmap, lambda d, w, b: F.conv3d(d, w.permute(0, 4, 1, 2, 3), b, padding=1),
+                         cin=cin, cout=cout, dtype=dtype)
+    kmap = build_conv_map(idx.to(device), SHAPE, BATCH, 3, 2, 1)
+    _check_against_dense(device, algo, idx, kmap, lambda d, w, b: F.conv_transpose3d(
+        d, w.permute(4, 0, 1, 2, 3), b, stride=2, padding=1, output_padding=[0, 1, 0]), inverse=True,
+        cin=cin, cout=cout, dtype=dtype)
 
 
 @pytest.mark.parametrize("algo", ALGORITHMS)

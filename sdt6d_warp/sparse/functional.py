@@ -8,11 +8,15 @@ For a map with neighbour table nbr_out [N_out, K] and weights W (spconv's KRSC l
 An inverse conv runs the same three formulas with nbr_out and nbr_in swapped.
 
 Algorithms (same results up to float rounding order; pick with `algo=` or set_default_algo):
-  gather_mm  the map's pairs grouped by offset: one Warp gather of all pair rows, one torch
-             matmul per offset over exactly that offset's pairs, one Warp reduction per site.
-  im2col     output-major: Warp builds [rows, K*Cin] (zeros where an offset is empty) in chunks,
-             one torch matmul per chunk against W reshaped; no reduction step, but it multiplies
-             the empty offsets too.
+  gather_mm    the map's pairs grouped by offset: one Warp gather of all pair rows, one torch
+               matmul per offset over exactly that offset's pairs, one Warp reduction per site
+               (few launches, large buffers: the CUDA default).
+  offset_loop  spconv's "Native" dataflow: per offset, gather its pairs, matmul, scatter-add into
+               the outputs (distinct within an offset, so no atomics); buffers of one offset
+               stay in cache (the CPU default).
+  im2col       output-major: Warp builds [rows, K*Cin] (zeros where an offset is empty) in
+               chunks, one torch matmul per chunk against W reshaped; no reduction step, but it
+               multiplies the empty offsets too.
 Neither uses float atomics: every sum runs in a fixed order, so results are bitwise identical
 run to run (the deterministic mode is the only mode). Sums accumulate in float32 (float64
 for float64 features); float16 / bfloat16 features are accepted on CUDA, and under
@@ -29,8 +33,8 @@ from .. import _arrays
 from ..kernels import sparse_conv as K
 from .kernel_map import KernelMap
 
-ALGORITHMS = ("gather_mm", "im2col")
-_DEFAULT_ALGO = {"cpu": "gather_mm", "cuda": "gather_mm"}
+ALGORITHMS = ("gather_mm", "offset_loop", "im2col")
+_DEFAULT_ALGO = {"cpu": "offset_loop", "cuda": "gather_mm"}
 # rows of an im2col chunk are capped so one chunk stays near this many bytes
 IM2COL_CHUNK_BYTES = 1 << 27
 
@@ -51,21 +55,68 @@ def _accum_dtype(dtype: torch.dtype) -> torch.dtype:
     return torch.float64 if dtype == torch.float64 else torch.float32
 
 
-def _words(t: torch.Tensor) -> torch.Tensor:
-    """View the rows of a contiguous 2-D tensor as 32-bit (or 16-bit) words."""
+def _widest(row_bytes: int, device: str) -> int:
+    """Bytes moved per element: 64 on the CPU, 16 on CUDA (coalesced), where rows allow."""
+    for size in ((16,) if device.startswith("cuda") else (64, 16)):
+        if row_bytes % size == 0:
+            return size
+    return 4 if row_bytes % 4 == 0 else 2
+
+
+_WORD = {64: K.vec16i, 16: wp.vec4i}
+
+
+def _words(t: torch.Tensor) -> wp.array:
+    """The rows of a contiguous 2-D tensor as a Warp array of raw words (64 to 2 bytes)."""
     row_bytes = t.shape[1] * t.element_size()
-    return t.view(torch.int32) if row_bytes % 4 == 0 else t.view(torch.int16)
+    size = _widest(row_bytes, _arrays.device_of(t))
+    if size in _WORD:
+        return wp.from_torch(t.view(torch.int32).view(t.shape[0], row_bytes // size, size // 4), dtype=_WORD[size])
+    return wp.from_torch(t.view(torch.int32) if size == 4 else t.view(torch.int16))
 
 
-def gather_rows(x: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
-    """x[idx] with a zero row for idx == -1 (Warp kernel)."""
-    out = torch.empty((idx.shape[0], x.shape[1]), dtype=x.dtype, device=x.device)
+_VECTOR = {(torch.float32, 16): K.vec16f, (torch.float32, 4): wp.vec4f, (torch.float64, 4): wp.vec4d}
+
+
+def _lane_count(dtype: torch.dtype, channels: int, device: str) -> int:
+    """Channels summed per element by the reduce / scatter kernels (16, 4 or 1)."""
+    for lanes in ((4,) if device.startswith("cuda") else (16, 4)):
+        if (dtype, lanes) in _VECTOR and channels % lanes == 0:
+            return lanes
+    return 1
+
+
+def _lanes(t: torch.Tensor, lanes: int) -> wp.array:
+    """A float tensor (rows, C) or a bias (C,) as Warp scalars or as vectors of `lanes` channels."""
+    if lanes > 1:
+        return wp.from_torch(t.view(*t.shape[:-1], t.shape[-1] // lanes, lanes), dtype=_VECTOR[(t.dtype, lanes)])
+    return wp.from_torch(t)
+
+
+def _split(width: int, device: str) -> tuple[int, int]:
+    """(threads per row, elements per thread): one element per thread on CUDA, a row on the CPU."""
+    if device.startswith("cuda"):
+        return max(1, width), 1
+    return 1, max(1, width)
+
+
+def _row_blocks(n: int, device: str) -> tuple[int, int]:
+    """(thread blocks, rows per thread): a row per thread on CUDA, all rows in one on the CPU."""
+    return (max(1, n), 1) if device.startswith("cuda") else (1, max(1, n))
+
+
+def gather_rows(x: torch.Tensor, idx: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """x[idx] with a zero row for idx == -1 (Warp kernel), into `out` when given."""
+    if out is None:
+        out = torch.empty((idx.shape[0], x.shape[1]), dtype=x.dtype, device=x.device)
     if out.numel():
         src, dst = _words(x), _words(out)
         device = _arrays.device_of(x)
+        threads, width = _split(dst.shape[1], device)
+        blocks, rows = _row_blocks(dst.shape[0], device)
         with _arrays.torch_stream(device, x):
-            wp.launch(K.gather_rows_kernel, dim=dst.shape, inputs=[wp.from_torch(src), wp.from_torch(idx)],
-                      outputs=[wp.from_torch(dst)], device=device)
+            wp.launch(K.gather_rows_kernel, dim=(blocks, threads), inputs=[src, wp.from_torch(idx), rows, width],
+                      outputs=[dst], device=device)
     return out
 
 
@@ -75,13 +126,13 @@ def im2col(x: torch.Tensor, nbr: torch.Tensor, row0: int, rows: int) -> torch.Te
     out = torch.empty((rows, kv * x.shape[1]), dtype=x.dtype, device=x.device)
     if out.numel():
         src = _words(x)
-        dst = out.view(rows * kv, x.shape[1])
-        dst = _words(dst).view(rows, kv * src.shape[1])
+        dst = _words(out.view(rows * kv, x.shape[1]))
+        dst = dst.reshape((rows, kv * src.shape[1]))
         device = _arrays.device_of(x)
+        threads, width = _split(src.shape[1], device)
         with _arrays.torch_stream(device, x):
-            wp.launch(K.im2col_kernel, dim=(rows, kv, src.shape[1]),
-                      inputs=[wp.from_torch(src), wp.from_torch(nbr), int(row0)], outputs=[wp.from_torch(dst)],
-                      device=device)
+            wp.launch(K.im2col_kernel, dim=(rows, kv, threads), inputs=[src, wp.from_torch(nbr), int(row0), width],
+                      outputs=[dst], device=device)
     return out
 
 
@@ -91,15 +142,30 @@ def reduce_pairs(products: torch.Tensor, pos: torch.Tensor, bias: torch.Tensor |
     n, c = pos.shape[0], products.shape[1]
     out = torch.empty((n, c), dtype=acc, device=products.device)
     if out.numel():
-        b = bias.detach().to(acc).contiguous() if bias is not None else torch.zeros(1, dtype=acc, device=out.device)
+        b = bias.detach().to(acc).contiguous() if bias is not None else torch.zeros(c, dtype=acc, device=out.device)
         if products.shape[0] == 0:  # no pairs at all: a 1-row dummy keeps the launch valid
             products = torch.zeros((1, c), dtype=products.dtype, device=products.device)
         device = _arrays.device_of(products)
+        lanes = _lane_count(acc, c, device) if products.dtype == acc else 1
+        threads, width = _split(c // lanes, device)
         with _arrays.torch_stream(device, products):
-            wp.launch(K.reduce_pairs_kernel, dim=(n, c),
-                      inputs=[wp.from_torch(products), wp.from_torch(pos), wp.from_torch(b), int(bias is not None)],
-                      outputs=[wp.from_torch(out)], device=device)
+            wp.launch(K.reduce_pairs_kernel, dim=(n, threads),
+                      inputs=[_lanes(products, lanes), wp.from_torch(pos), _lanes(b, lanes), int(bias is not None),
+                              width], outputs=[_lanes(out, lanes)], device=device)
     return out
+
+
+def scatter_add(acc: torch.Tensor, idx: torch.Tensor, src: torch.Tensor) -> None:
+    """acc[idx[p]] += src[p] in place; idx must be distinct (the pairs of one offset)."""
+    if src.numel():
+        device = _arrays.device_of(acc)
+        lanes = _lane_count(acc.dtype, acc.shape[1], device) if src.dtype == acc.dtype else 1
+        threads, width = _split(acc.shape[1] // lanes, device)
+        blocks, rows = _row_blocks(src.shape[0], device)
+        with _arrays.torch_stream(device, acc):
+            wp.launch(K.scatter_add_kernel, dim=(blocks, threads),
+                      inputs=[_lanes(src.contiguous(), lanes), wp.from_torch(idx), rows, width],
+                      outputs=[_lanes(acc, lanes)], device=device)
 
 
 def _offset_matmuls(a: torch.Tensor, w: torch.Tensor, offsets: list[int]) -> torch.Tensor:
@@ -127,6 +193,7 @@ class _Side:
     """The tables of one direction of a map: rows written, their neighbour table, pair roles."""
 
     def __init__(self, kmap: KernelMap, inverse: bool, need_pairs: bool):
+        self.subm = kmap.subm
         self.nbr_fwd = kmap.nbr_in if inverse else kmap.nbr_out  # output-major table of this conv
         self.nbr_bwd = kmap.nbr_out if inverse else kmap.nbr_in  # input-major table (dgrad)
         if need_pairs:
@@ -138,8 +205,119 @@ class _Side:
             self.offsets = pl.offsets
 
 
+def _forward_gather_mm(x, w3, bias, side):
+    w_fwd = w3.permute(1, 2, 0).contiguous()  # [K, Cin, Cout]
+    products = _offset_matmuls(gather_rows(x, side.gather_in), w_fwd, side.offsets)
+    return reduce_pairs(products, side.pos_fwd, bias).to(x.dtype)
+
+
+def _backward_gather_mm(x, w3, g, side, need_dx, need_dw):
+    dx = dw = None
+    g_pairs = gather_rows(g, side.gather_out)
+    if need_dx:
+        w_bwd = w3.permute(1, 0, 2).contiguous()  # [K, Cout, Cin]
+        dx = reduce_pairs(_offset_matmuls(g_pairs, w_bwd, side.offsets), side.pos_bwd, None).to(x.dtype)
+    if need_dw:
+        dw = _offset_wgrad(gather_rows(x, side.gather_in), g_pairs, side.offsets, x.shape[1], g.shape[1])
+    return dx, dw
+
+
+def _segments(offsets):
+    return [(k, offsets[k], offsets[k + 1]) for k in range(len(offsets) - 1) if offsets[k + 1] > offsets[k]]
+
+
+def _forward_offset_loop(x, w3, bias, side):
+    cout, kv, cin = w3.shape
+    w_fwd = w3.permute(1, 2, 0).contiguous()
+    centre = kv // 2 if side.subm else -1
+    acc_dtype = _accum_dtype(x.dtype)
+    if centre >= 0:  # the submanifold centre offset is the identity: no gather, no scatter
+        acc = (x @ w_fwd[centre]).to(acc_dtype)
+    else:
+        acc = torch.zeros((side.nbr_fwd.shape[0], cout), dtype=acc_dtype, device=x.device)
+    if bias is not None:
+        acc += bias.detach().to(acc_dtype)
+    segments = [seg for seg in _segments(side.offsets) if seg[0] != centre]
+    rows = max((e - s for _, s, e in segments), default=0)
+    # one pair of buffers for all offsets: large fresh allocations cost page faults on the CPU
+    buf_in = torch.empty((rows, cin), dtype=x.dtype, device=x.device)
+    buf_out = torch.empty((rows, cout), dtype=x.dtype, device=x.device)
+    for k, s, e in segments:
+        a = gather_rows(x, side.gather_in[s:e], buf_in[:e - s])
+        scatter_add(acc, side.gather_out[s:e], torch.mm(a, w_fwd[k], out=buf_out[:e - s]))
+    return acc.to(x.dtype)
+
+
+def _backward_offset_loop(x, w3, g, side, need_dx, need_dw):
+    cout, kv, cin = w3.shape
+    acc_dtype = _accum_dtype(x.dtype)
+    w_bwd = w3.permute(1, 0, 2).contiguous()
+    centre = kv // 2 if side.subm else -1
+    dw = torch.zeros((kv, cin, cout), dtype=x.dtype, device=x.device) if need_dw else None
+    dx_acc = None
+    if need_dx:
+        dx_acc = (g @ w_bwd[centre]).to(acc_dtype) if centre >= 0 else torch.zeros(
+            (x.shape[0], cin), dtype=acc_dtype, device=x.device)
+    if need_dw and centre >= 0:
+        torch.mm(x.t(), g, out=dw[centre])
+    segments = [seg for seg in _segments(side.offsets) if seg[0] != centre]
+    rows = max((e - s for _, s, e in segments), default=0)
+    buf_g = torch.empty((rows, cout), dtype=x.dtype, device=x.device)
+    buf_x = torch.empty((rows, cin), dtype=x.dtype, device=x.device) if need_dw else None
+    buf_dx = torch.empty((rows, cin), dtype=x.dtype, device=x.device) if need_dx else None
+    for k, s, e in segments:
+        g_k = gather_rows(g, side.gather_out[s:e], buf_g[:e - s])
+        if need_dw:
+            torch.mm(gather_rows(x, side.gather_in[s:e], buf_x[:e - s]).t(), g_k, out=dw[k])
+        if need_dx:
+            scatter_add(dx_acc, side.gather_in[s:e], torch.mm(g_k, w_bwd[k], out=buf_dx[:e - s]))
+    return (dx_acc.to(x.dtype) if need_dx else None), dw
+
+
 def _chunk_rows(cols: int, element_size: int) -> int:
     return max(1, IM2COL_CHUNK_BYTES // max(1, cols * element_size))
+
+
+def _forward_im2col(x, w3, bias, side):
+    cout, kv, cin = w3.shape
+    n_out = side.nbr_fwd.shape[0]
+    w_flat = w3.reshape(cout, kv * cin).t()  # [K*Cin, Cout]
+    out = torch.empty((n_out, cout), dtype=x.dtype, device=x.device)
+    step = _chunk_rows(kv * cin, x.element_size())
+    for r0 in range(0, n_out, step):
+        r1 = min(n_out, r0 + step)
+        a = im2col(x, side.nbr_fwd, r0, r1 - r0)
+        if bias is not None:
+            torch.addmm(bias.to(x.dtype), a, w_flat, out=out[r0:r1])
+        else:
+            torch.mm(a, w_flat, out=out[r0:r1])
+    return out
+
+
+def _backward_im2col(x, w3, g, side, need_dx, need_dw):
+    cout, kv, cin = w3.shape
+    n_in, n_out = x.shape[0], g.shape[0]
+    dx = dw = None
+    if need_dx:
+        w_back = w3.permute(1, 0, 2).reshape(kv * cout, cin)  # [K*Cout, Cin]
+        dx = torch.empty_like(x)
+        step = _chunk_rows(kv * cout, g.element_size())
+        for r0 in range(0, n_in, step):
+            r1 = min(n_in, r0 + step)
+            torch.mm(im2col(g, side.nbr_bwd, r0, r1 - r0), w_back, out=dx[r0:r1])
+    if need_dw:
+        acc = torch.zeros((kv * cin, cout), dtype=x.dtype, device=x.device)
+        step = _chunk_rows(kv * cin, x.element_size())
+        for r0 in range(0, n_out, step):
+            r1 = min(n_out, r0 + step)
+            acc.addmm_(im2col(x, side.nbr_fwd, r0, r1 - r0).t(), g[r0:r1])
+        dw = acc.view(kv, cin, cout)
+    return dx, dw
+
+
+_FORWARD = {"gather_mm": _forward_gather_mm, "offset_loop": _forward_offset_loop, "im2col": _forward_im2col}
+_BACKWARD = {"gather_mm": _backward_gather_mm, "offset_loop": _backward_offset_loop, "im2col": _backward_im2col}
+_NEEDS_PAIRS = {"gather_mm": True, "offset_loop": True, "im2col": False}
 
 
 class SparseConvFunction(torch.autograd.Function):
@@ -148,31 +326,9 @@ class SparseConvFunction(torch.autograd.Function):
     def forward(ctx, features, weight, bias, kmap: KernelMap, inverse: bool, algo: str):
         # dtypes were settled by sparse_conv(); autocast must not recast the pieces inside
         with torch.autocast("cuda", enabled=False):
-            return SparseConvFunction._forward(ctx, features, weight, bias, kmap, inverse, algo)
-
-    @staticmethod
-    def _forward(ctx, features, weight, bias, kmap: KernelMap, inverse: bool, algo: str):
-        cout, cin = weight.shape[0], weight.shape[-1]
-        kv = kmap.kernel_volume
-        side = _Side(kmap, inverse, algo == "gather_mm")
-        x = features.contiguous()
-        w3 = weight.reshape(cout, kv, cin)
-        if algo == "gather_mm":
-            w_fwd = w3.permute(1, 2, 0).contiguous()  # [K, Cin, Cout]
-            products = _offset_matmuls(gather_rows(x, side.gather_in), w_fwd, side.offsets)
-            out = reduce_pairs(products, side.pos_fwd, bias).to(x.dtype)
-        else:
-            n_out = side.nbr_fwd.shape[0]
-            w_flat = w3.reshape(cout, kv * cin).t()  # [K*Cin, Cout]
-            out = torch.empty((n_out, cout), dtype=x.dtype, device=x.device)
-            step = _chunk_rows(kv * cin, x.element_size())
-            for r0 in range(0, n_out, step):
-                r1 = min(n_out, r0 + step)
-                a = im2col(x, side.nbr_fwd, r0, r1 - r0)
-                if bias is not None:
-                    torch.addmm(bias.to(x.dtype), a, w_flat, out=out[r0:r1])
-                else:
-                    torch.mm(a, w_flat, out=out[r0:r1])
+            x = features.contiguous()
+            side = _Side(kmap, inverse, _NEEDS_PAIRS[algo])
+            out = _FORWARD[algo](x, weight.reshape(weight.shape[0], kmap.kernel_volume, weight.shape[-1]), bias, side)
         ctx.save_for_backward(x, weight)
         ctx.kmap, ctx.inverse, ctx.algo, ctx.has_bias = kmap, inverse, algo, bias is not None
         ctx.bias_dtype = bias.dtype if bias is not None else None
@@ -181,48 +337,18 @@ class SparseConvFunction(torch.autograd.Function):
     @staticmethod
     @custom_bwd(device_type="cuda")
     def backward(ctx, grad_out):
-        with torch.autocast("cuda", enabled=False):
-            return SparseConvFunction._backward(ctx, grad_out)
-
-    @staticmethod
-    def _backward(ctx, grad_out):
         x, weight = ctx.saved_tensors
-        kmap, algo = ctx.kmap, ctx.algo
-        cout, cin = weight.shape[0], weight.shape[-1]
-        kv = kmap.kernel_volume
-        side = _Side(kmap, ctx.inverse, algo == "gather_mm")
-        g = grad_out.contiguous().to(x.dtype)
-        w3 = weight.reshape(cout, kv, cin)
         need_dx, need_dw, need_db = ctx.needs_input_grad[:3]
-        dx = dw = db = None
-        if algo == "gather_mm":
-            g_pairs = gather_rows(g, side.gather_out)
-            if need_dx:
-                w_bwd = w3.permute(1, 0, 2).contiguous()  # [K, Cout, Cin]
-                dx = reduce_pairs(_offset_matmuls(g_pairs, w_bwd, side.offsets), side.pos_bwd, None).to(x.dtype)
-            if need_dw:
-                x_pairs = gather_rows(x, side.gather_in)
-                dw = _offset_wgrad(x_pairs, g_pairs, side.offsets, cin, cout)  # [K, Cin, Cout]
-        else:
-            n_in, n_out = x.shape[0], g.shape[0]
-            if need_dx:
-                w_back = w3.permute(1, 0, 2).reshape(kv * cout, cin)  # [K*Cout, Cin]
-                dx = torch.empty_like(x)
-                step = _chunk_rows(kv * cout, g.element_size())
-                for r0 in range(0, n_in, step):
-                    r1 = min(n_in, r0 + step)
-                    torch.mm(im2col(g, side.nbr_bwd, r0, r1 - r0), w_back, out=dx[r0:r1])
-            if need_dw:
-                acc = torch.zeros((kv * cin, cout), dtype=x.dtype, device=x.device)
-                step = _chunk_rows(kv * cin, x.element_size())
-                for r0 in range(0, n_out, step):
-                    r1 = min(n_out, r0 + step)
-                    acc.addmm_(im2col(x, side.nbr_fwd, r0, r1 - r0).t(), g[r0:r1])
-                dw = acc.view(kv, cin, cout)
-        if dw is not None:
-            dw = dw.permute(2, 0, 1).reshape(weight.shape).to(weight.dtype)
-        if need_db and ctx.has_bias:
-            db = g.sum(0, dtype=_accum_dtype(g.dtype)).to(ctx.bias_dtype)
+        with torch.autocast("cuda", enabled=False):
+            g = grad_out.contiguous().to(x.dtype)
+            side = _Side(ctx.kmap, ctx.inverse, _NEEDS_PAIRS[ctx.algo])
+            w3 = weight.reshape(weight.shape[0], ctx.kmap.kernel_volume, weight.shape[-1])
+            dx, dw = _BACKWARD[ctx.algo](x, w3, g, side, need_dx, need_dw)
+            if dw is not None:
+                dw = dw.permute(2, 0, 1).reshape(weight.shape).to(weight.dtype)
+            db = None
+            if need_db and ctx.has_bias:
+                db = g.sum(0, dtype=_accum_dtype(g.dtype)).to(ctx.bias_dtype)
         return dx, dw, db, None, None, None
 
 

@@ -127,6 +127,12 @@ def _check_indices(indices: torch.Tensor, spatial_shape, batch_size: int, reach:
                          f"hash key range ({COORD_MAX})")
 
 
+def offsets_per_thread(device: str, count: int) -> tuple[int, int]:
+    """(offsets per thread, threads per site): all offsets in one thread on the CPU, one on CUDA."""
+    per = 1 if device.startswith("cuda") else max(1, count)
+    return per, max(1, -(-count // per))
+
+
 def _wp(t: torch.Tensor, dtype=None) -> wp.array:
     return wp.from_torch(t, dtype=dtype) if dtype is not None else wp.from_torch(t)
 
@@ -165,13 +171,14 @@ def build_subm_map(indices: torch.Tensor, spatial_shape, batch_size: int, kernel
     device = _arrays.device_of(indices)
     indices = indices.contiguous()
     n, kv = indices.shape[0], math.prod(ks)
-    nbr_out = torch.empty((n, kv), dtype=torch.int32, device=indices.device)
+    nbr_out = torch.full((n, kv), -1, dtype=torch.int32, device=indices.device)
     nbr_in = torch.full((n, kv), -1, dtype=torch.int32, device=indices.device)
+    per, chunks = offsets_per_thread(device, kv // 2)
     with _arrays.torch_stream(device, indices):
         table_keys, table_values = _site_table(indices, spatial_shape, batch_size, device)
         if n:
-            wp.launch(K.subm_neighbors_kernel, dim=(n, kv),
-                      inputs=[_wp(indices), wp.vec3i(*ks), wp.vec3i(*dil), table_keys, table_values],
+            wp.launch(K.subm_neighbors_kernel, dim=(n, chunks),
+                      inputs=[_wp(indices), wp.vec3i(*ks), wp.vec3i(*dil), per, table_keys, table_values],
                       outputs=[_wp(nbr_out), _wp(nbr_in)], device=device)
     return KernelMap(True, ks, (1, 1, 1), padding, dil, int(batch_size), indices, indices, spatial_shape,
                      list(spatial_shape), nbr_out, nbr_in)
@@ -194,6 +201,7 @@ def build_conv_map(indices: torch.Tensor, spatial_shape, batch_size: int, kernel
     n, kv = indices.shape[0], math.prod(ks)
     dev = indices.device
     vks, vst, vpad, vdil = wp.vec3i(*ks), wp.vec3i(*st), wp.vec3i(*pad), wp.vec3i(*dil)
+    per, chunks = offsets_per_thread(device, kv)
     with _arrays.torch_stream(device, indices):
         table_keys, table_values = _site_table(indices, spatial_shape, batch_size, device)
         bound = max(1, min(n * _outputs_per_input(ks, st, dil), int(batch_size) * math.prod(out_shape)))
@@ -203,8 +211,8 @@ def build_conv_map(indices: torch.Tensor, spatial_shape, batch_size: int, kernel
         status = torch.zeros(2, dtype=torch.int32, device=dev)
         wok, wov = _wp(out_keys, wp.uint64), _wp(out_values)
         if n:
-            wp.launch(K.conv_candidates_kernel, dim=(n, kv),
-                      inputs=[_wp(indices), vks, vst, vpad, vdil, wp.vec3i(*out_shape), bound],
+            wp.launch(K.conv_candidates_kernel, dim=(n, chunks),
+                      inputs=[_wp(indices), vks, vst, vpad, vdil, wp.vec3i(*out_shape), bound, per],
                       outputs=[wok, wov, _wp(status)], device=device)
         n_out, failed = status.tolist()
         if failed:
@@ -220,8 +228,8 @@ def build_conv_map(indices: torch.Tensor, spatial_shape, batch_size: int, kernel
             wp.utils.radix_sort_pairs(wsk, _wp(sort_vals), n_out)
             wp.launch(K.rank_sorted_keys_kernel, dim=n_out, inputs=[wsk, wok, wov], outputs=[_wp(out_indices)],
                       device=device)
-            wp.launch(K.conv_neighbors_kernel, dim=(n_out, kv),
-                      inputs=[_wp(out_indices), vks, vst, vpad, vdil, table_keys, table_values],
+            wp.launch(K.conv_neighbors_kernel, dim=(n_out, chunks),
+                      inputs=[_wp(out_indices), vks, vst, vpad, vdil, per, table_keys, table_values],
                       outputs=[_wp(nbr_out), _wp(nbr_in)], device=device)
     return KernelMap(False, ks, st, pad, dil, int(batch_size), indices, out_indices, spatial_shape, out_shape,
                      nbr_out, nbr_in)
@@ -236,9 +244,11 @@ def build_pairs(nbr_out: torch.Tensor, num_in: int) -> PairList:
     scan = torch.empty_like(flags)
     pos_out = torch.empty((n_out, kv), dtype=torch.int32, device=dev)
     pos_in = torch.full((num_in, kv), -1, dtype=torch.int32, device=dev)
+    per, chunks = offsets_per_thread(device, kv)
     with _arrays.torch_stream(device, nbr_out):
         if n_out:
-            wp.launch(K.pair_flags_kernel, dim=(n_out, kv), inputs=[_wp(nbr_out)], outputs=[_wp(flags)], device=device)
+            wp.launch(K.pair_flags_kernel, dim=(n_out, chunks), inputs=[_wp(nbr_out), per], outputs=[_wp(flags)],
+                      device=device)
             wp.utils.array_scan(_wp(flags), _wp(scan), inclusive=True)
             ends = scan.view(kv, n_out)[:, -1].tolist()  # one host read: the segment ends
         else:
@@ -247,6 +257,6 @@ def build_pairs(nbr_out: torch.Tensor, num_in: int) -> PairList:
         pair_in = torch.empty(total, dtype=torch.int32, device=dev)
         pair_out = torch.empty(total, dtype=torch.int32, device=dev)
         if n_out:
-            wp.launch(K.pair_fill_kernel, dim=(n_out, kv), inputs=[_wp(nbr_out), _wp(scan)],
+            wp.launch(K.pair_fill_kernel, dim=(n_out, chunks), inputs=[_wp(nbr_out), _wp(scan), per],
                       outputs=[_wp(pair_in), _wp(pair_out), _wp(pos_out), _wp(pos_in)], device=device)
     return PairList(pair_in, pair_out, pos_out, pos_in, [0] + [int(e) for e in ends])
