@@ -27,7 +27,7 @@ import numpy as np
 import torch
 
 from sdt6d_warp import _arrays
-from sdt6d_warp.sparse.functional import ALGORITHMS, sparse_conv
+from sdt6d_warp.sparse.functional import ALGORITHMS, TILE_M, _tile_tables, sparse_conv
 from sdt6d_warp.sparse.kernel_map import build_subm_map
 
 
@@ -202,7 +202,9 @@ def run_scene(name, coords, args, device, anchors, rows):
     kmap = build_subm_map(indices, shape, 1, 3)
     pl = kmap.pairs()
     pairs_per_site = pl.offsets[-1] / max(1, n)
-    print(f"\n## {name}: {n} voxels, grid {shape}, {pairs_per_site:.2f} neighbours per voxel (k=3)")
+    _, tile_mask, _ = _tile_tables(kmap, kmap.nbr_out)
+    print(f"\n## {name}: {n} voxels, grid {shape}, {pairs_per_site:.2f} neighbours per voxel (k=3); "
+          f"warp_tiles runs {float(tile_mask.float().mean()) * 27:.2f} of 27 offsets per {TILE_M}-row tile")
     w_, r_ = args.warmup, args.reps
     t_map = timed(lambda: build_subm_map(indices, shape, 1, 3), device, w_, r_)
     t_pairs = timed(lambda: build_subm_map(indices, shape, 1, 3).pairs(), device, w_, r_)
@@ -222,10 +224,14 @@ def run_scene(name, coords, args, device, anchors, rows):
             grad = torch.randn(n, c, generator=g).to(dev, dtype)
 
             def record(label, fwd, fwd_bwd, rebuilt, threads=False):
-                with _OneThread(threads):
-                    tf = timed(fwd, device, w_, r_)
-                    tfb = timed(fwd_bwd, device, w_, r_)
-                    tr = timed(rebuilt, device, w_, r_) if rebuilt is not None else float("nan")
+                try:
+                    with _OneThread(threads):
+                        tf = timed(fwd, device, w_, r_)
+                        tfb = timed(fwd_bwd, device, w_, r_)
+                        tr = timed(rebuilt, device, w_, r_) if rebuilt is not None else float("nan")
+                except Exception as e:  # one failing variant must not hide the others' figures
+                    print(f"{dtype_name} C={c:<4d} {label:<22s} FAILED: {type(e).__name__}: {e}", flush=True)
+                    return
                 rows.append((name, n, dtype_name, c, "SubM k3", label, tf, tfb, tr))
                 print(f"{dtype_name} C={c:<4d} {label:<22s} fwd {tf:10.3f} ms   fwd+bwd {tfb:10.3f} ms   "
                       f"fwd, map rebuilt {tr:10.3f} ms", flush=True)
@@ -279,7 +285,8 @@ def main(argv=None) -> int:
     p.add_argument("--scenes", default=",".join(SCENES), help=f"comma list of {list(SCENES)}")
     p.add_argument("--channels", default="16,64,128")
     p.add_argument("--dtypes", default="fp32,fp16", help="fp32 and/or fp16 (fp16 on CUDA only)")
-    p.add_argument("--algos", default=",".join(ALGORITHMS), help=f"comma list of {list(ALGORITHMS)}")
+    p.add_argument("--algos", default=None,
+                   help=f"comma list of {list(ALGORITHMS)} (default: all; warp_tiles only on CUDA, its CPU path is slow)")
     p.add_argument("--anchors", default="torch,spconv,spconv-triton")
     p.add_argument("--warmup", type=int, default=None)
     p.add_argument("--reps", type=int, default=None)
@@ -289,7 +296,7 @@ def main(argv=None) -> int:
     cuda = device.startswith("cuda")
     args.channels = [int(c) for c in args.channels.split(",")]
     args.dtypes = args.dtypes.split(",")
-    args.algos = args.algos.split(",")
+    args.algos = args.algos.split(",") if args.algos else [a for a in ALGORITHMS if cuda or a != "warp_tiles"]
     for a in args.algos:
         if a not in ALGORITHMS:
             p.error(f"--algos: {a!r} is not one of {ALGORITHMS}")

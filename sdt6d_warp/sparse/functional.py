@@ -17,6 +17,10 @@ Algorithms (same results up to float rounding order; pick with `algo=` or set_de
   im2col       output-major: Warp builds [rows, K*Cin] (zeros where an offset is empty) in
                chunks, one torch matmul per chunk against W reshaped; no reduction step, but it
                multiplies the empty offsets too.
+  warp_tiles   fused implicit GEMM in Warp tiles (kernels/sparse_tiles.py): rows gathered
+               straight into tiles, products accumulated in float32 tiles, offsets empty for a
+               whole tile skipped; dgrad the same on the transposed map, wgrad gather-gather.
+               Meant for CUDA (cuBLASDx tiles); on the CPU it is correct but slow.
 Neither uses float atomics: every sum runs in a fixed order, so results are bitwise identical
 run to run (the deterministic mode is the only mode). Sums accumulate in float32 (float64
 for float64 features); float16 / bfloat16 features are accepted on CUDA, and under
@@ -33,7 +37,7 @@ from .. import _arrays
 from ..kernels import sparse_conv as K
 from .kernel_map import KernelMap
 
-ALGORITHMS = ("gather_mm", "offset_loop", "im2col")
+ALGORITHMS = ("gather_mm", "offset_loop", "im2col", "warp_tiles")
 _DEFAULT_ALGO = {"cpu": "offset_loop", "cuda": "gather_mm"}
 # rows of an im2col chunk are capped so one chunk stays near this many bytes
 IM2COL_CHUNK_BYTES = 1 << 27
@@ -68,6 +72,7 @@ _WORD = {64: K.vec16i, 16: wp.vec4i}
 
 def _words(t: torch.Tensor) -> wp.array:
     """The rows of a contiguous 2-D tensor as a Warp array of raw words (64 to 2 bytes)."""
+    t = t.detach()
     row_bytes = t.shape[1] * t.element_size()
     size = _widest(row_bytes, _arrays.device_of(t))
     if size in _WORD:
@@ -88,6 +93,7 @@ def _lane_count(dtype: torch.dtype, channels: int, device: str) -> int:
 
 def _lanes(t: torch.Tensor, lanes: int) -> wp.array:
     """A float tensor (rows, C) or a bias (C,) as Warp scalars or as vectors of `lanes` channels."""
+    t = t.detach()
     if lanes > 1:
         return wp.from_torch(t.view(*t.shape[:-1], t.shape[-1] // lanes, lanes), dtype=_VECTOR[(t.dtype, lanes)])
     return wp.from_torch(t)
@@ -190,19 +196,24 @@ def _offset_wgrad(a: torch.Tensor, g: torch.Tensor, offsets: list[int], cin: int
 
 
 class _Side:
-    """The tables of one direction of a map: rows written, their neighbour table, pair roles."""
+    """The tables of one direction of a map: neighbour tables and, on first use, pair roles."""
 
-    def __init__(self, kmap: KernelMap, inverse: bool, need_pairs: bool):
-        self.subm = kmap.subm
+    def __init__(self, kmap: KernelMap, inverse: bool):
+        self.kmap, self.inverse, self.subm = kmap, inverse, kmap.subm
         self.nbr_fwd = kmap.nbr_in if inverse else kmap.nbr_out  # output-major table of this conv
         self.nbr_bwd = kmap.nbr_out if inverse else kmap.nbr_in  # input-major table (dgrad)
-        if need_pairs:
-            pl = kmap.pairs()
-            self.gather_in = pl.pair_out if inverse else pl.pair_in
-            self.gather_out = pl.pair_in if inverse else pl.pair_out
-            self.pos_fwd = pl.pos_in if inverse else pl.pos_out
-            self.pos_bwd = pl.pos_out if inverse else pl.pos_in
-            self.offsets = pl.offsets
+
+    def __getattr__(self, name):
+        # pair lists are built lazily: im2col and the warp_tiles forward never need them
+        if name not in ("gather_in", "gather_out", "pos_fwd", "pos_bwd", "offsets"):
+            raise AttributeError(name)
+        pl, inv = self.kmap.pairs(), self.inverse
+        self.gather_in = pl.pair_out if inv else pl.pair_in
+        self.gather_out = pl.pair_in if inv else pl.pair_out
+        self.pos_fwd = pl.pos_in if inv else pl.pos_out
+        self.pos_bwd = pl.pos_out if inv else pl.pos_in
+        self.offsets = pl.offsets
+        return getattr(self, name)
 
 
 def _forward_gather_mm(x, w3, bias, side):
@@ -315,9 +326,80 @@ def _backward_im2col(x, w3, g, side, need_dx, need_dw):
     return dx, dw
 
 
-_FORWARD = {"gather_mm": _forward_gather_mm, "offset_loop": _forward_offset_loop, "im2col": _forward_im2col}
-_BACKWARD = {"gather_mm": _backward_gather_mm, "offset_loop": _backward_offset_loop, "im2col": _backward_im2col}
-_NEEDS_PAIRS = {"gather_mm": True, "offset_loop": True, "im2col": False}
+TILE_M = 64  # output rows per thread block of the warp_tiles algorithm
+TILE_BLOCK_DIM = 128
+
+
+def _tile_tables(kmap: KernelMap, nbr: torch.Tensor):
+    """Rows sorted by neighbour pattern for the warp_tiles kernel, all padded to whole tiles:
+    (nbr_t [K, rows] of the sorted rows, mask [tiles, K] of offsets with any neighbour,
+    out_rows [rows] the output row of each sorted row, -1 for padding)."""
+    cache = kmap.__dict__.setdefault("_tile_tables", {})
+    key = (nbr.data_ptr(), TILE_M)
+    if key not in cache:
+        n, kv = nbr.shape
+        tiles = -(-n // TILE_M)
+        valid = nbr >= 0
+        if kv <= 62:  # a pattern fits one int64: sort by it (stable, so ties keep site order)
+            bits = (valid.long() << torch.arange(kv, device=nbr.device)).sum(1)
+            order = torch.sort(bits, stable=True).indices.int()
+        else:
+            order = torch.arange(n, dtype=torch.int32, device=nbr.device)
+        out_rows = torch.full((tiles * TILE_M,), -1, dtype=torch.int32, device=nbr.device)
+        out_rows[:n] = order
+        padded = torch.full((tiles * TILE_M, kv), -1, dtype=torch.int32, device=nbr.device)
+        padded[:n] = nbr[order.long()]
+        mask = (padded.view(tiles, TILE_M, kv) >= 0).any(1).to(torch.int32).contiguous()
+        cache[key] = (padded.t().contiguous(), mask, out_rows)
+    return cache[key]
+
+
+def _tile_size(channels: int) -> int:
+    return 64 if channels > 32 else (32 if channels > 16 else 16)
+
+
+def implicit_gemm(x: torch.Tensor, w: torch.Tensor, kmap: KernelMap, nbr: torch.Tensor) -> torch.Tensor:
+    """Y[o] = sum_k x[nbr[o, k]] w[k] by the fused Warp tile kernel; w is [K, Cin, Cout]."""
+    from ..kernels import sparse_tiles
+
+    n, cout = nbr.shape[0], w.shape[2]
+    acc = _accum_dtype(x.dtype)
+    out = torch.empty((n, cout), dtype=acc, device=x.device)
+    if n == 0:
+        return out
+    nbr_t, mask, out_rows = _tile_tables(kmap, nbr)
+    tile_n, tile_k = _tile_size(cout), min(32, _tile_size(x.shape[1]))
+    kernel = sparse_tiles.implicit_gemm_kernel(TILE_M, tile_n, tile_k, wp.float64 if acc == torch.float64 else wp.float32)
+    device = _arrays.device_of(x)
+    with _arrays.torch_stream(device, x):
+        wp.launch_tiled(kernel, dim=(mask.shape[0], -(-cout // tile_n)),
+                        inputs=[wp.from_torch(x.detach()), wp.from_torch(w.detach()), wp.from_torch(nbr_t),
+                                wp.from_torch(mask), wp.from_torch(out_rows)],
+                        outputs=[wp.from_torch(out)], block_dim=TILE_BLOCK_DIM, device=device)
+    return out
+
+
+def _forward_warp_tiles(x, w3, bias, side):
+    out = implicit_gemm(x, w3.permute(1, 2, 0).contiguous(), side.kmap, side.nbr_fwd)
+    if bias is not None:
+        out += bias.detach().to(out.dtype)
+    return out.to(x.dtype)
+
+
+def _backward_warp_tiles(x, w3, g, side, need_dx, need_dw):
+    dx = dw = None
+    if need_dx:
+        dx = implicit_gemm(g, w3.permute(1, 0, 2).contiguous(), side.kmap, side.nbr_bwd).to(x.dtype)
+    if need_dw:  # gather-gather over the pair lists, one matmul per offset
+        dw = _offset_wgrad(gather_rows(x, side.gather_in), gather_rows(g, side.gather_out), side.offsets,
+                           x.shape[1], g.shape[1])
+    return dx, dw
+
+
+_FORWARD = {"gather_mm": _forward_gather_mm, "offset_loop": _forward_offset_loop, "im2col": _forward_im2col,
+            "warp_tiles": _forward_warp_tiles}
+_BACKWARD = {"gather_mm": _backward_gather_mm, "offset_loop": _backward_offset_loop, "im2col": _backward_im2col,
+             "warp_tiles": _backward_warp_tiles}
 
 
 class SparseConvFunction(torch.autograd.Function):
@@ -327,7 +409,7 @@ class SparseConvFunction(torch.autograd.Function):
         # dtypes were settled by sparse_conv(); autocast must not recast the pieces inside
         with torch.autocast("cuda", enabled=False):
             x = features.contiguous()
-            side = _Side(kmap, inverse, _NEEDS_PAIRS[algo])
+            side = _Side(kmap, inverse)
             out = _FORWARD[algo](x, weight.reshape(weight.shape[0], kmap.kernel_volume, weight.shape[-1]), bias, side)
         ctx.save_for_backward(x, weight)
         ctx.kmap, ctx.inverse, ctx.algo, ctx.has_bias = kmap, inverse, algo, bias is not None
@@ -341,7 +423,7 @@ class SparseConvFunction(torch.autograd.Function):
         need_dx, need_dw, need_db = ctx.needs_input_grad[:3]
         with torch.autocast("cuda", enabled=False):
             g = grad_out.contiguous().to(x.dtype)
-            side = _Side(ctx.kmap, ctx.inverse, _NEEDS_PAIRS[ctx.algo])
+            side = _Side(ctx.kmap, ctx.inverse)
             w3 = weight.reshape(weight.shape[0], ctx.kmap.kernel_volume, weight.shape[-1])
             dx, dw = _BACKWARD[ctx.algo](x, w3, g, side, need_dx, need_dw)
             if dw is not None:
