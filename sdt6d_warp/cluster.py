@@ -62,7 +62,7 @@ def dbscan(points: Any, eps: float, min_samples: int, batch: Any = None) -> Any:
 
     with _arrays.torch_stream(device, points, batch):
         lower = wp.full(3, value=math.inf, dtype=float)
-        errors = wp.zeros(2, dtype=wp.int32)
+        errors = wp.zeros(3, dtype=wp.int32)  # bad range, non-finite points, number of cells
         wp.launch(K.lower_bound_kernel, dim=n, inputs=[pts], outputs=[lower, errors])
         keys = wp.empty(2 * n, dtype=wp.uint64)
         order = wp.empty(2 * n, dtype=wp.int32)
@@ -73,7 +73,8 @@ def dbscan(points: Any, eps: float, min_samples: int, batch: Any = None) -> Any:
         wp.launch(K.cell_heads_kernel, dim=n, inputs=[keys], outputs=[heads])
         cell_scan = wp.empty(n, dtype=wp.int32)
         wp.utils.array_scan(heads, cell_scan, inclusive=True)
-        bad_range, bad_points = (int(v) for v in errors.numpy())
+        wp.copy(errors, cell_scan, dest_offset=2, src_offset=n - 1, count=1)
+        bad_range, bad_points, num_cells = (int(v) for v in errors.numpy())
         if bad_points:
             raise ValueError(f"points: {bad_points} points with non-finite coordinates")
         if bad_range:
@@ -81,7 +82,6 @@ def dbscan(points: Any, eps: float, min_samples: int, batch: Any = None) -> Any:
                 f"points/batch: {bad_range} points outside the range DBSCAN can index (batch ids "
                 f"0..1023, extent up to {131069 * side:.4g} per axis for eps={eps:g})"
             )
-        num_cells = int(cell_scan.numpy()[n - 1])
         if num_cells * 125 >= 2**31:
             raise ValueError(f"points: {num_cells} occupied cells exceed what one DBSCAN launch can index")
         sorted_points = wp.empty(n, dtype=wp.vec3)

@@ -31,7 +31,10 @@ Stopping: Open3D's rule. An instance stops when fitness and inlier RMSE both cha
 than `tolerance` in one iteration (tolerance=0 runs exactly max_iterations), or after
 max_iterations updates. `iterations` counts the updates applied. fitness / inlier_rmse are those
 of the returned pose. An instance without any correspondence keeps its pose, with fitness 0 and
-inlier RMSE 0 (Open3D's values), never NaN.
+inlier RMSE 0 (Open3D's values), never NaN; with one or two correspondences point-to-point only
+translates, and a point-to-plane system that does not constrain all six degrees of freedom (a
+flat patch) leaves the pose as it is. A correspondence is a pair within
+max_correspondence_distance (inclusive).
 
 Arrays in follow sdt6d_warp._arrays; results come back as the kind of `scene_points` (float32
 poses, int32 iterations). Units are metres.

@@ -65,14 +65,14 @@ def test_vote_like_data_matches_sklearn(device):
     assert labels.max() == ref.labels_.max() and labels.max() >= 25
 
 
-def test_neighbour_at_exactly_eps_counts():
+def test_neighbour_at_exactly_eps_counts(device):
     # dyadic coordinates: distances are exact, 0.25 apart on a line, eps = 0.25
     points = np.c_[np.arange(6) * 0.25, np.zeros(6), np.zeros(6)].astype(np.float32)
-    assert (dbscan(points, 0.25, 3) == 0).all()
+    pts = wp.array(points, dtype=wp.vec3, device=device)
+    assert (dbscan(pts, 0.25, 3).numpy() == 0).all()
     ref = DBSCAN(eps=0.25, min_samples=3).fit(points.astype(np.float64)).labels_
     assert (ref == 0).all()
-    labels = dbscan(points, 0.2499, 2)
-    assert (labels == -1).all()
+    assert (dbscan(pts, 0.2499, 2).numpy() == -1).all()
 
 
 def test_empty_all_noise_and_single_point_clusters(device):
@@ -120,3 +120,15 @@ def test_bad_arguments():
     bad[2, 0] = np.inf
     with pytest.raises(ValueError, match="non-finite"):
         dbscan(bad, 0.1, 2)
+
+
+def test_repeatable(device):
+    """Union-find races (CUDA) must not change the result: identical labels run to run. (Across
+    devices labels may differ only where a distance is within float32 rounding of eps, since
+    CUDA contracts multiply-adds; scikit-learn agreement is tested on each device above.)"""
+    rng = np.random.default_rng(7)
+    points = vote_like(30000, rng)
+    pts = wp.array(points, dtype=wp.vec3, device=device)
+    first = dbscan(pts, 0.004, 10).numpy()
+    for _ in range(3):
+        assert np.array_equal(dbscan(pts, 0.004, 10).numpy(), first)

@@ -281,3 +281,28 @@ def test_bad_arguments():
     with pytest.raises(ValueError, match="model_normals"):
         batched_icp(scene, np.zeros(4, np.int32), model, np.zeros(10, np.int32), T, method="point_to_plane",
                     model_normals=np.zeros((3, 3), np.float32))
+
+
+def test_repeatable_and_close_to_cpu(device):
+    """Block reductions, not float atomics: the same result run to run; CUDA agrees with the
+    CPU up to float32 summation order."""
+    rng = np.random.default_rng(8)
+    model, normals = part(3000, rng)
+    T_gt = world_poses(10, rng)
+    scene, batch, _ = visible_scene(model, normals, T_gt, rng, count=1000, noise=0.0005)
+    T0 = perturb(T_gt, math.radians(5), 0.005, rng)
+    kw = dict(instance_model=np.zeros(10, np.int32), max_iterations=20, max_correspondence_distance=0.01,
+              tolerance=0.0)
+    args = to_torch(device, scene, batch, model, np.zeros(len(model), np.int32), T0)
+    kw_dev = dict(kw, instance_model=to_torch(device, kw["instance_model"])[0])
+    for method in ("point_to_point", "point_to_plane"):
+        first = batched_icp(*args, method=method, model_normals=to_torch(device, normals)[0], **kw_dev)
+        again = batched_icp(*args, method=method, model_normals=to_torch(device, normals)[0], **kw_dev)
+        assert torch.equal(first.transformation, again.transformation)
+        assert torch.equal(first.fitness, again.fitness)
+        if device != "cpu":
+            cpu = batched_icp(scene, batch, model, np.zeros(len(model), np.int32), T0, method=method,
+                              model_normals=normals, **kw)
+            angle, shift = pose_errors(first.transformation.cpu().numpy().astype(np.float64),
+                                       cpu.transformation.astype(np.float64))
+            assert angle.max() < 0.01 and shift.max() < 1e-5

@@ -218,3 +218,21 @@ def test_nearest_surface_rejects_bad_input():
         nearest_surface(q, model, mb, np.eye(4)[None], query_batch=np.zeros(2, np.int32))
     with pytest.raises(ValueError, match="max_distance"):
         nearest_surface(q, model, mb, np.eye(4)[None], max_distance=-1.0)
+
+
+def test_nearest_surface_same_on_cpu_and_cuda(cuda_device):
+    rng = np.random.default_rng(12)
+    model_points, model_batch, poses, instance_model, instance_sample = _posed_scene(rng)
+    queries = rng.uniform(-0.1, 0.1, size=(5000, 3)).astype(np.float32)
+    query_batch = rng.integers(0, 2, size=len(queries)).astype(np.int32)
+    args = (model_points, model_batch, poses, instance_model, query_batch, instance_sample, 0.03)
+    cpu = nearest_surface(queries, *args[:4], query_batch=args[4], instance_sample=args[5], max_distance=args[6])
+    t = [torch.as_tensor(a, device=cuda_device) for a in (queries, *args[:6])]
+    gpu = nearest_surface(t[0], t[1], t[2], t[3], t[4], t[5], t[6], 0.03)
+    ref_i, ref_b, ref_d, gap = _brute_surface(queries, query_batch, model_points, model_batch, poses,
+                                              instance_model, instance_sample, 0.03)
+    # ties closer than float32 rounding may resolve differently (CUDA contracts multiply-adds)
+    clear = gap > 1e-5
+    for g, c in zip(gpu[:2], cpu[:2]):
+        assert np.array_equal(g.cpu().numpy()[clear], c[clear])
+    np.testing.assert_allclose(gpu[2].cpu().numpy(), cpu[2], atol=1e-6)
