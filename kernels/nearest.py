@@ -7,13 +7,16 @@ size chosen so that the box holds about `cells_per_point` cells per point of the
 cells of all groups live in one array (a group's cells start at `group_cell_offset[g]`) and
 the points are stored sorted by cell, so a group's points, and a cell's points, are
 contiguous. Dense per-group grids need no hashing: a cell is found by index arithmetic, and
-a query outside a group's box skips the cells that do not exist.
+a query outside a group's box skips the cells that do not exist. Points are stored relative to
+their group's origin (its bounding-box minimum), which keeps float32 distances accurate for
+clouds far from the world origin.
 
-`grid_nearest` finds the nearest point of one group by visiting cells in shells (rings) of
-growing Chebyshev radius around the query's cell and stops as soon as no unvisited cell can
-hold a closer point, or the search radius is exhausted. Results are exact, and ties in
-distance go to the smaller original point index, so the answer does not depend on the order
-in which points were stored or threads ran.
+`grid_nearest` finds the nearest point of one group in two phases: shells (rings) of cells of
+growing Chebyshev radius around the query's cell until one yields a candidate (or no unvisited
+cell can hold a point within the radius), then every cell overlapping the ball of the best
+distance so far. A caller that already knows a candidate (the ICP's previous match) starts at
+the second phase. Results are exact, and ties in distance go to the smaller original point
+index, so the answer does not depend on the order in which points were stored or threads ran.
 
 Build (host side in sdt6d_warp.nearest): group bounds -> group layout -> scan of cell counts
 -> one host read of the total -> cell id per point -> stable radix sort -> cell starts.
