@@ -10,7 +10,8 @@ Block activation inserts block keys into the shared hash table (kernels/hashmap.
 the slot of every block the call touches; `gather_blocks` then copies each resident block's
 coordinates and stamp into dense arrays indexed by the block's dense index. The integration
 kernel runs one thread per voxel of the active blocks and loops over the views in registers,
-writing each voxel once.
+writing each voxel once: Open3D's averaged TSDF and weight, and the nearest observation that
+surface extraction reads (nearer_observation).
 
 Conventions: voxel g (integer, world grid) has its centre at (g + 0.5) * voxel_size; block b holds
 voxels b * L .. b * L + L - 1 per axis, x fastest inside a block (Open3D's layout); a camera point
@@ -264,6 +265,27 @@ def gather_blocks(
     block_stamp[b] = slot_stamp[s]
 
 
+@wp.func
+def nearer_observation(near: float, weight: float, phi: float) -> float:
+    """The voxel's nearest observation after one more, phi: the smallest positive phi any view
+    gave, else (no view saw the voxel in free space) the negative phi closest to zero.
+
+    Free space is evidence (the voxel lies between a camera and the surface that camera saw);
+    a negative value only says the voxel lies behind some surface, which at grazing views and
+    in an object's shadow is the far side of that object, not the surface near the voxel. The
+    running average mixes both kinds, and where they disagree its zero crossing moves off the
+    surface by up to a few voxels with trunc = 8 voxels."""
+    if weight <= 0.0:
+        return phi
+    if phi > 0.0:
+        if near <= 0.0 or phi < near:
+            return phi
+        return near
+    if near <= 0.0 and phi > near:
+        return phi
+    return near
+
+
 SEGMENT = wp.constant(8)
 vec_segment = wp.types.vector(length=8, dtype=wp.float32)
 
@@ -288,12 +310,16 @@ def integrate_voxels(
     max_weight: float,
     tsdf: wp.array(dtype=wp.float32),
     weight: wp.array(dtype=wp.float32),
+    nearest: wp.array(dtype=wp.float32),
 ):
     """One thread per run of up to SEGMENT voxels along x of one block row; every view updates
     them in turn (Open3D's running average: phi = clamp((d - z) / trunc, -1, 1), observations
     with d - z < -trunc skipped). Walking the run steps the projected point by a constant, so
     the per-voxel cost is a few adds, two multiplies and the depth read; the running values stay
-    in registers and each voxel is written once."""
+    in registers and each voxel is written once.
+
+    `nearest` keeps, beside the average, the observation nearest the surface with free space
+    first (nearer_observation); it depends on no view order, so it is deterministic on CUDA."""
     thread = wp.tid()
     segments = (resolution + SEGMENT - 1) / SEGMENT
     row = thread / segments
@@ -316,10 +342,12 @@ def integrate_voxels(
     )
     f = vec_segment()
     w = vec_segment()
+    near = vec_segment()
     for j in range(SEGMENT):
         if j < count:
             f[j] = tsdf[first + j]
             w[j] = weight[first + j]
+            near[j] = nearest[first + j]
     changed = int(0)
     for c in range(num_views):
         Kc = K[c]
@@ -347,6 +375,7 @@ def integrate_voxels(
                     if d > 0.0 and s >= -trunc:
                         phi = wp.min(s, trunc) / trunc
                         wj = w[j]
+                        near[j] = nearer_observation(near[j], wj, phi)
                         f[j] = (f[j] * wj + phi) / (wj + 1.0)
                         w[j] = wp.min(wj + 1.0, max_weight)
                         changed = 1
@@ -355,6 +384,7 @@ def integrate_voxels(
             if j < count:
                 tsdf[first + j] = f[j]
                 weight[first + j] = w[j]
+                nearest[first + j] = near[j]
 
 
 @wp.kernel

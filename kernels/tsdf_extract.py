@@ -4,13 +4,15 @@ Both follow count -> scan -> fill: a first kernel writes a per-voxel count, the 
 reads the total once, a second kernel writes each voxel's outputs at its scanned offset, so the
 output order is the voxel order (block dense index, then x fastest) on every device.
 
-Surface points follow Open3D's ExtractPointCloud: a point on every edge from a voxel to its +x,
-+y or +z neighbour (looked up across block borders through the hash table) whose TSDF values
-change sign, at the linear zero crossing. Both voxels must have weight >= weight_threshold, and
-the step |phi_a - phi_b| must stay below `max_step`: a sign change between far-apart values is
-the edge of an occlusion or of the truncation band, not a surface. Normals are the normalised
-TSDF gradient (central differences, one-sided where a neighbour is unobserved), interpolated
-along the edge like the point.
+Surface points follow Open3D's ExtractPointCloud on the field passed in (SparseTSDF passes the
+nearest-observation field, see kernels/tsdf.py nearer_observation): a point on every edge from a
+voxel to its +x, +y or +z neighbour (looked up across block borders through the hash table)
+whose values change sign, at the linear zero crossing. Both voxels must have weight >=
+weight_threshold, and the step |phi_a - phi_b| must stay below `max_step`: a sign change between
+far-apart values is the edge of an occlusion (a view's ray passing from beside an object into
+it) or of the truncation band, not a surface. Normals are the normalised gradient of the same
+field (central differences, one-sided where a neighbour is unobserved), interpolated along the
+edge like the point.
 """
 import warp as wp
 
@@ -97,6 +99,7 @@ def count_observed(weight: wp.array(dtype=wp.float32), min_weight: float, counts
 def fill_observed(
     tsdf: wp.array(dtype=wp.float32),
     weight: wp.array(dtype=wp.float32),
+    nearest: wp.array(dtype=wp.float32),
     block_coords: wp.array(dtype=wp.vec3i),
     min_weight: float,
     offsets: wp.array(dtype=wp.int32),
@@ -105,6 +108,7 @@ def fill_observed(
     centres: wp.array(dtype=wp.vec3),
     tsdf_out: wp.array(dtype=wp.float32),
     weight_out: wp.array(dtype=wp.float32),
+    nearest_out: wp.array(dtype=wp.float32),
 ):
     i = wp.tid()
     if weight[i] < min_weight:
@@ -114,6 +118,7 @@ def fill_observed(
     centres[o] = voxel_centre(block_coords[v[0]], resolution, v[1], v[2], v[3], voxel_size)
     tsdf_out[o] = tsdf[i]
     weight_out[o] = weight[i]
+    nearest_out[o] = nearest[i]
 
 
 @wp.func

@@ -9,7 +9,8 @@
                                      every view first, then update every active voxel with every
                                      view, all views in one launch whatever their sizes
   voxels() / to_points_sdf()         observed voxel centres with their TSDF (the paper's P_sdf)
-  extract_point_cloud()              surface points at TSDF zero crossings, with normals
+  nearest_observations()             per observed voxel, the view's phi nearest the surface
+  extract_point_cloud()              surface points at the zero crossings of that field, with normals
 
 `backproject` and `fuse_point_cloud` give the paper's vanilla representation: the union of the
 back-projected depth points in the world frame, optionally averaged per voxel.
@@ -29,6 +30,14 @@ Conventions, where Open3D, BOP and spconv differ:
 - Extrinsics are world->camera 4x4 (BOP's cam_R_w2c, cam_t_w2c in metres), OpenCV camera axes.
 - Extraction keeps voxels with weight >= weight_threshold (Open3D uses >, with a default of 3,
   which drops surfaces seen by three views or fewer); the default 1 keeps single-view surfaces.
+- Extraction departs from Open3D in the field it reads: beside the averaged TSDF each voxel keeps
+  its nearest observation (the smallest positive phi any view gave, else the negative phi
+  closest to zero; kernels/tsdf.py nearer_observation). Free space is evidence, a negative
+  value only says "behind some surface": at grazing views and in an object's shadow (within tau
+  behind its front) views see a voxel through the object, and their average can put the zero
+  crossing a few voxels off the surface where they disagree (up to 2.2 voxels on a sphere of
+  8 voxels' radius resting on a plane, trunc 8 voxels), which the nearest observation does not.
+  The averaged TSDF and its weights, what voxels() and to_points_sdf() return, stay Open3D's.
 
 Arrays: inputs may be numpy arrays, Warp arrays or torch tensors; results come back as the kind of
 the depth images last integrated (numpy before any), or as `kind=` asks. The volume's state lives
@@ -381,7 +390,8 @@ class SparseTSDF:
     """A block-hashed sparse TSDF volume on one device.
 
     voxel_size: metres (> 0). block_resolution: L, voxels per block edge. trunc_voxels: tau in
-    voxels. max_blocks: capacity of the block table; tsdf and weight take 8 * L^3 bytes per block
+    voxels. max_blocks: capacity of the block table; tsdf, weight and nearest observation take
+    12 * L^3 bytes per block
     (4 KiB at L = 8), allocated up front. activation: "surface" activates the blocks holding a
     back-projected depth point (the paper's indicator I(b)); "band" also those the ray crosses
     within +-tau of the depth (as Open3D). pixel_stride: only every n-th pixel of each row and
@@ -427,6 +437,7 @@ class SparseTSDF:
         n_vox = self.max_blocks * L ** 3
         self._tsdf = wp.zeros(n_vox, dtype=wp.float32, device=dev)
         self._weight = wp.zeros(n_vox, dtype=wp.float32, device=dev)
+        self._nearest = wp.zeros(n_vox, dtype=wp.float32, device=dev)
         self._block_coords = wp.zeros(self.max_blocks, dtype=wp.vec3i, device=dev)
         self._block_stamp = wp.full(self.max_blocks, value=-1, dtype=wp.int32, device=dev)
         self._slot_stamp = wp.full(self.table.capacity, value=-1, dtype=wp.int32, device=dev)
@@ -453,6 +464,7 @@ class SparseTSDF:
             if n:
                 self._tsdf[:n].zero_()
                 self._weight[:n].zero_()
+                self._nearest[:n].zero_()
                 self._block_stamp[:used].fill_(-1)
             self._slot_stamp.fill_(-1)
             self._range_errors.zero_()
@@ -527,7 +539,7 @@ class SparseTSDF:
                             "with a larger max_blocks) before integrating again")
             raise HashTableFullError(
                 f"SparseTSDF needs {needed} blocks but has max_blocks={self.max_blocks}; construct it with "
-                f"max_blocks >= {needed} (each block costs {8 * self.block_resolution ** 3} bytes)"
+                f"max_blocks >= {needed} (each block costs {12 * self.block_resolution ** 3} bytes)"
             )
         self._num_blocks = used
         wp.launch(_k.gather_blocks, dim=t.capacity,
@@ -564,70 +576,92 @@ class SparseTSDF:
                           views.t_w2c, views.num_views, self._block_coords, self._block_stamp,
                           1 if only_touched else 0, self._stamp, self.block_resolution, self.voxel_size,
                           self.trunc, self.max_weight],
-                  outputs=[self._tsdf, self._weight], device=self.device)
+                  outputs=[self._tsdf, self._weight, self._nearest], device=self.device)
 
     # -- read-out ------------------------------------------------------------------------------
     def voxels(self, min_weight: float = 1.0, kind: str | None = None):
         """(centres (M, 3) world metres, tsdf (M,), weight (M,)) of the voxels of active blocks with
         weight >= min_weight (min_weight=0 lists every voxel of every active block)."""
+        kind = kind or self._kind
+        with _stream_for(self.device, kind):
+            centres, tsdf, weight, _ = self._observed(min_weight)
+        return _arrays.from_warp(centres, kind), _arrays.from_warp(tsdf, kind), _arrays.from_warp(weight, kind)
+
+    def nearest_observations(self, min_weight: float = 1.0, kind: str | None = None):
+        """(M,) per voxel of voxels(min_weight), in its order: the observation nearest the surface,
+        free space first (the smallest positive phi of any view, else the negative phi closest to
+        zero; 0 for unobserved voxels). extract_point_cloud() finds its zero crossings."""
+        kind = kind or self._kind
+        with _stream_for(self.device, kind):
+            nearest = self._observed(min_weight)[3]
+        return _arrays.from_warp(nearest, kind)
+
+    def _observed(self, min_weight: float):
+        """Warp arrays (centres, tsdf, weight, nearest) of the voxels with weight >= min_weight."""
         from .kernels import tsdf_extract as _x
 
-        kind = kind or self._kind
         n = self._num_blocks * self.block_resolution ** 3
-        with _stream_for(self.device, kind):
-            counts = wp.empty(n, dtype=wp.int32, device=self.device)
-            offsets = wp.empty(n, dtype=wp.int32, device=self.device)
-            if n:
-                wp.launch(_x.count_observed, dim=n, inputs=[self._weight, float(min_weight)], outputs=[counts])
-            m = _scan_total(counts, offsets)
-            centres = wp.empty(m, dtype=wp.vec3, device=self.device)
-            tsdf = wp.empty(m, dtype=wp.float32, device=self.device)
-            weight = wp.empty(m, dtype=wp.float32, device=self.device)
-            if m:
-                wp.launch(_x.fill_observed, dim=n,
-                          inputs=[self._tsdf, self._weight, self._block_coords, float(min_weight), offsets,
-                                  self.block_resolution, self.voxel_size],
-                          outputs=[centres, tsdf, weight])
-        return _arrays.from_warp(centres, kind), _arrays.from_warp(tsdf, kind), _arrays.from_warp(weight, kind)
+        counts = wp.empty(n, dtype=wp.int32, device=self.device)
+        offsets = wp.empty(n, dtype=wp.int32, device=self.device)
+        if n:
+            wp.launch(_x.count_observed, dim=n, inputs=[self._weight, float(min_weight)], outputs=[counts])
+        m = _scan_total(counts, offsets)
+        out = (wp.empty(m, dtype=wp.vec3, device=self.device),) + tuple(
+            wp.empty(m, dtype=wp.float32, device=self.device) for _ in range(3))
+        if m:
+            wp.launch(_x.fill_observed, dim=n,
+                      inputs=[self._tsdf, self._weight, self._nearest, self._block_coords, float(min_weight),
+                              offsets, self.block_resolution, self.voxel_size],
+                      outputs=list(out))
+        return out
 
     def to_points_sdf(self, min_weight: float = 1.0, kind: str | None = None):
         """(M, 4) [x, y, z, phi] of the observed voxels: the paper's sparse representation P_sdf."""
         from .kernels import tsdf_extract as _x
 
         kind = kind or self._kind
-        centres, tsdf, _ = self.voxels(min_weight, kind="warp")
-        m = tsdf.shape[0]
         with _stream_for(self.device, kind):
+            centres, tsdf, _, _ = self._observed(min_weight)
+            m = tsdf.shape[0]
             out = wp.empty((m, 4), dtype=wp.float32, device=self.device)
             if m:
                 wp.launch(_x.join_points_sdf, dim=m, inputs=[centres, tsdf], outputs=[out])
         return _arrays.from_warp(out, kind)
 
-    def extract_point_cloud(self, weight_threshold: float = 1.0, max_step: float = 1.0, kind: str | None = None):
-        """Surface points (N, 3) and unit normals (N, 3) at the TSDF's zero crossings.
+    def extract_point_cloud(self, weight_threshold: float = 1.0, max_step: float = 2.5, kind: str | None = None):
+        """Surface points (N, 3) and unit normals (N, 3) at the zero crossings of the voxels'
+        nearest observations (nearest_observations(); the averaged TSDF is not used, see the
+        module docstring).
 
         A point lies on each edge between neighbouring voxels (also across block borders) whose
-        TSDF changes sign, both with weight >= weight_threshold and |phi_a - phi_b| <= max_step
-        (a larger jump is an occlusion edge, not a surface). Normals point to the free side.
+        nearest observations change sign, both with weight >= weight_threshold, where the two
+        observed distances differ by at most max_step voxels (a larger jump is an occlusion edge,
+        where one view's ray passes beside an object and the next voxel's into it; a surface seen
+        at up to about 65 degrees from its normal stays below the default 2.5). Normals are the
+        normalised gradient of that field and point to the free side.
         """
+        if not (max_step > 0):
+            raise ValueError(f"max_step must be a positive number of voxels, got {max_step}")
         from .kernels import tsdf_extract as _x
 
         kind = kind or self._kind
         n = self._num_blocks * self.block_resolution ** 3
         t = self.table
-        common = [self._tsdf, self._weight, t.table_keys, t.table_values, self._block_coords, self.block_resolution]
+        common = [self._nearest, self._weight, t.table_keys, t.table_values, self._block_coords,
+                  self.block_resolution]
+        step = float(max_step) * self.voxel_size / self.trunc  # voxels -> phi
         with _stream_for(self.device, kind):
             counts = wp.empty(n, dtype=wp.int32, device=self.device)
             offsets = wp.empty(n, dtype=wp.int32, device=self.device)
             if n:
-                wp.launch(_x.count_crossings, dim=n, inputs=common + [float(weight_threshold), float(max_step)],
+                wp.launch(_x.count_crossings, dim=n, inputs=common + [float(weight_threshold), step],
                           outputs=[counts])
             m = _scan_total(counts, offsets)
             points = wp.empty(m, dtype=wp.vec3, device=self.device)
             normals = wp.empty(m, dtype=wp.vec3, device=self.device)
             if m:
                 wp.launch(_x.fill_crossings, dim=n,
-                          inputs=common + [self.voxel_size, float(weight_threshold), float(max_step), offsets],
+                          inputs=common + [self.voxel_size, float(weight_threshold), step, offsets],
                           outputs=[points, normals])
         return _arrays.from_warp(points, kind), _arrays.from_warp(normals, kind)
 

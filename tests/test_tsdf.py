@@ -147,6 +147,31 @@ def dense_tsdf_np(centres, views, tau, blocks_of_view=None, block=None, max_weig
     return f, w, ambiguous
 
 
+def nearest_observation_np(centres, views, tau):
+    """Per voxel the smallest positive phi of any view, else the largest non-positive one, else 0
+    (nearest pixel, observations with s < -tau skipped, as dense_tsdf_np)."""
+    phis = []
+    for depth, K, T in views:
+        h, wd = depth.shape
+        pc = centres @ T[:3, :3].T + T[:3, 3]
+        z = pc[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ui = np.floor(K[0, 0] * pc[:, 0] / z + K[0, 1] * pc[:, 1] / z + K[0, 2] + 0.5)
+            vi = np.floor(K[1, 1] * pc[:, 1] / z + K[1, 2] + 0.5)
+        inside = (z > 0) & (ui >= 0) & (ui < wd) & (vi >= 0) & (vi < h)
+        d = np.zeros(len(centres))
+        d[inside] = depth[vi[inside].astype(int), ui[inside].astype(int)]
+        s = d - z
+        phi = np.minimum(s, tau) / tau
+        phis.append(np.where(inside & (d > 0) & (s >= -tau), phi, np.nan))
+    phis = np.stack(phis)
+    with np.errstate(invalid="ignore"):
+        smallest_free = np.nanmin(np.where(phis > 0, phis, np.inf), 0)
+        closest_behind = np.nanmax(np.where(phis <= 0, phis, -np.inf), 0)
+    return np.where(np.isfinite(smallest_free), smallest_free,
+                    np.where(np.isfinite(closest_behind), closest_behind, 0.0))
+
+
 def as_np(x):
     if type(x).__module__.startswith("torch"):
         return x.detach().cpu().numpy()
@@ -189,6 +214,12 @@ def test_integrate_views_matches_dense_reference(scene, device):
     np.testing.assert_allclose(f[ok], ref_f[ok], atol=2e-5)
     assert (ref_w > 0).sum() > 0.3 * len(ref_w)  # the comparison covers observed voxels
     assert (ref_f[ref_w > 0] < 0).any() and (ref_f[ref_w > 0] > 0).any()
+
+    # the nearest observation: free space first, else the negative phi closest to zero
+    near = as_np(vol.nearest_observations(min_weight=0.0, kind="numpy"))
+    ref_near = nearest_observation_np((g + 0.5) * VOXEL, list(zip(depths, Ks, Ts)), 8 * VOXEL)
+    np.testing.assert_allclose(near[ok], ref_near[ok], atol=2e-5)
+    assert (ref_near[ok & (ref_w > 0)] != ref_f[ok & (ref_w > 0)]).mean() > 0.05  # not the average
 
     # voxels(min_weight) lists exactly the observed ones; to_points_sdf joins them
     c1, f1, w1 = (as_np(a) for a in vol.voxels(min_weight=1.0))
@@ -262,22 +293,17 @@ def visible_surface_samples(depths, Ks, Ts):
 
 @pytest.mark.parametrize("activation", ["band", "surface"])
 def test_extracted_surface_lies_on_the_analytic_surface(scene, device, activation):
-    """Zero crossings against the true plane and sphere.
-
-    The band is 4 voxels (16 mm, what the default 8 gives at 2 mm voxels). A few crossings seen
-    only at grazing angles, at the sphere's limb or in the sphere/floor crease where the two
-    surfaces' bands overlap, sit up to about 0.75 voxel off: there the views' projective
-    distances disagree, a property of projective TSDF fusion, not of the sparse grid.
-    """
+    """Zero crossings against the true plane and sphere, at the default band of 8 voxels (as
+    large as the sphere's radius, so views see the sphere's far side and the floor under it
+    through the sphere): every point within half a voxel of the surface."""
     Ks, Ts, depths = scene
-    vol = SparseTSDF(VOXEL, trunc_voxels=4.0, max_blocks=8000, device=device, activation=activation)
+    vol = SparseTSDF(VOXEL, max_blocks=8000, device=device, activation=activation)
     vol.integrate_views(depths, Ks, Ts, depth_scale=1.0)
     points, normals = (as_np(a) for a in vol.extract_point_cloud(weight_threshold=1.0))
     assert len(points) > 2000
     dist = true_distance(points.astype(np.float64))
-    within_half = (dist <= 0.5 * VOXEL).mean()
-    assert within_half >= 0.995, f"{100 * within_half:.2f}% of the points within half a voxel"
-    assert dist.max() <= VOXEL, f"max distance {dist.max() * 1000:.2f} mm"
+    far = int((dist > 0.5 * VOXEL).sum())
+    assert far == 0, f"{far} points farther than half a voxel, up to {dist.max() / VOXEL:.2f} voxel"
     np.testing.assert_allclose(np.linalg.norm(normals, axis=1), 1.0, atol=1e-4)
     # normals point to the free side: up on the floor, outward on the sphere
     on_floor = (np.abs(points[:, 2] - PLANE_Z) < 1e-3) & (np.linalg.norm(points[:, :2] - SPHERE_C[:2], axis=1) > 0.04)
@@ -507,6 +533,8 @@ def test_bad_arguments_are_named(scene):
         vol.integrate_views([depths[0] > 0] + depths[1:], Ks, Ts)
     with pytest.raises(ValueError, match="depth_scale"):
         vol.integrate(depths[0], Ks[0], Ts[0], depth_scale=0.0)
+    with pytest.raises(ValueError, match="max_step"):
+        vol.extract_point_cloud(max_step=0.0)
     with pytest.raises(ValueError, match="masks must match"):
         vol.integrate_views(depths, Ks, Ts, masks=[np.ones((3, 3), bool)] * 4)
 
