@@ -16,7 +16,6 @@ CUDA times are synchronised around each region; medians of --repeats runs after 
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import time
 
@@ -26,18 +25,7 @@ from scipy.spatial import cKDTree
 
 from sdt6d_warp.data.symmetry import symmetry_transformations
 from sdt6d_warp.metrics.pose_error import adi_batch, mspd_batch, mssd_batch
-
-
-def device_name(device: str) -> str:
-    if device.startswith("cuda"):
-        return torch.cuda.get_device_name(torch.device(device))
-    name = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as f:
-            name = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return f"CPU: {name or 'unknown'}"
+from _common import device_name  # noqa: E402
 
 
 def random_rotations(rng, n):

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import platform
 import statistics
 import time
 
@@ -35,6 +34,7 @@ import warp as wp
 from sdt6d_warp import _arrays
 from sdt6d_warp.cluster import dbscan
 from sdt6d_warp.icp import batched_icp
+from _common import device_name  # noqa: E402
 
 try:
     import open3d as o3d
@@ -43,18 +43,6 @@ except Exception as exc:  # missing, or missing its shared libraries
     OPEN3D_MISSING = f"open3d not available ({type(exc).__name__}: {exc}); its anchors are skipped"
 else:
     OPEN3D_MISSING = ""
-
-
-def device_name(device: str) -> str:
-    if device == "cpu":
-        name = platform.processor() or platform.machine()
-        try:
-            with open("/proc/cpuinfo") as f:
-                name = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-        except (OSError, StopIteration):
-            pass
-        return f"CPU: {name}"
-    return f"{wp.get_device(device).name} ({torch.cuda.get_device_name(torch.device(device))})"
 
 
 def timed(fn, device: str, repeats: int) -> float:

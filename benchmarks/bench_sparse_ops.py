@@ -17,7 +17,6 @@ two sides use the same number of cores. CUDA times are synchronised around each 
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import time
 
@@ -25,18 +24,7 @@ import numpy as np
 import torch
 
 from sdt6d_warp.sparse import coarsen, lift, voxelize, window_partition
-
-
-def device_name(device: str) -> str:
-    if device.startswith("cuda"):
-        return torch.cuda.get_device_name(torch.device(device))
-    name = platform.processor()
-    try:
-        with open("/proc/cpuinfo") as f:
-            name = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-    except (OSError, StopIteration):
-        pass
-    return f"CPU: {name or 'unknown'}"
+from _common import device_name  # noqa: E402
 
 
 def bin_scene(n: int, seed: int = 0) -> np.ndarray:

@@ -8,7 +8,6 @@ note when open3d is missing).
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import time
 
@@ -18,6 +17,7 @@ import warp as wp
 from sdt6d_warp._arrays import init_warp, normalize_device
 from sdt6d_warp.data.render import raycast_views
 from sdt6d_warp.data.synth import MAX_RAY, CameraRig, SceneGenerator
+from _common import device_name  # noqa: E402
 
 
 def timed(fn, device, repeats):
@@ -42,7 +42,7 @@ def main():
     args = ap.parse_args()
     init_warp()
     device = normalize_device(args.device)
-    name = wp.get_device(device).name if device != "cpu" else (platform.processor() or platform.machine())
+    name = device_name(device)
     print(f"device: {device} ({name}); {args.cameras} cameras {args.width}x{args.height}, {args.objects} parts")
 
     gen = SceneGenerator(rig=CameraRig(num_cameras=args.cameras, image_sizes=((args.width, args.height),)),

@@ -19,7 +19,6 @@ wp.synchronize_device around the call, after warm-up; medians.
 from __future__ import annotations
 
 import argparse
-import platform
 import statistics
 import time
 
@@ -30,19 +29,9 @@ from sdt6d_warp import _arrays
 from sdt6d_warp.data.render import MeshScene, render_depth
 from sdt6d_warp.demo import build_bin_scene, ring_cameras
 from sdt6d_warp.tsdf import SparseTSDF
+from _common import cpu_name, device_name  # noqa: E402
 
 VOXEL = 0.002
-
-
-def cpu_name() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("model name"):
-                    return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def render_views(sizes, device="cpu", seed=0):
@@ -167,7 +156,7 @@ def main():
               f"cpu time {ours_band[1] / cpu:.2f}")
 
     if device.startswith("cuda"):
-        name = wp.get_device(device).name
+        name = device_name(device)
         row(f"sdt6d_warp.tsdf {name}, band, stride 4", *bench_ours(depths, Ks, Ts, device, "band", 4, args.reps))
         row(f"sdt6d_warp.tsdf {name}, surface, stride 1", *bench_ours(depths, Ks, Ts, device, "surface", 1, args.reps))
         if not args.no_ipd:
