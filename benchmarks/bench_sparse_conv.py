@@ -200,7 +200,7 @@ def run_scene(name, coords, args, device, anchors, rows):
     shape = [int(s) + 2 for s in coords.max(0)]
     n = len(coords)
     kmap = build_subm_map(indices, shape, 1, 3)
-    pl = kmap.pairs()
+    pl = kmap.pairs(positions=True)
     pairs_per_site = pl.offsets[-1] / max(1, n)
     _, tile_mask, _ = _tile_tables(kmap, kmap.nbr_out)
     print(f"\n## {name}: {n} voxels, grid {shape}, {pairs_per_site:.2f} neighbours per voxel (k=3); "
@@ -208,9 +208,18 @@ def run_scene(name, coords, args, device, anchors, rows):
     w_, r_ = args.warmup, args.reps
     t_map = timed(lambda: build_subm_map(indices, shape, 1, 3), device, w_, r_)
     t_pairs = timed(lambda: build_subm_map(indices, shape, 1, 3).pairs(), device, w_, r_)
+    t_pos = timed(lambda: build_subm_map(indices, shape, 1, 3).pairs(positions=True), device, w_, r_)
     rows.append((name, n, "-", "-", "map build", "sdt6d-warp", t_map, float("nan"), float("nan")))
     rows.append((name, n, "-", "-", "map+pairs build", "sdt6d-warp", t_pairs, float("nan"), float("nan")))
-    print(f"map build {t_map:.3f} ms, map + pair lists {t_pairs:.3f} ms")
+    rows.append((name, n, "-", "-", "map+pairs+positions build", "sdt6d-warp", t_pos, float("nan"), float("nan")))
+
+    def map_and_tiles():
+        m = build_subm_map(indices, shape, 1, 3)
+        return _tile_tables(m, m.nbr_out), _tile_tables(m, m.nbr_in)
+    t_tiles = timed(map_and_tiles, device, w_, r_)
+    rows.append((name, n, "-", "-", "map+tile tables build", "sdt6d-warp", t_tiles, float("nan"), float("nan")))
+    print(f"map build {t_map:.3f} ms; with pair lists (offset_loop) {t_pairs:.3f} ms; with pair positions "
+          f"(gather_mm) {t_pos:.3f} ms; with warp_tiles tables {t_tiles:.3f} ms")
     pair_in, pair_out = pl.pair_in.long(), pl.pair_out.long()
     g = torch.Generator().manual_seed(0)
     for dtype_name in args.dtypes:

@@ -200,6 +200,7 @@ def pair_fill_kernel(
     nbr_out: wp.array2d(dtype=wp.int32),
     scan: wp.array(dtype=wp.int32),
     offsets_per_thread: int,
+    with_positions: int,
     pair_in: wp.array(dtype=wp.int32),
     pair_out: wp.array(dtype=wp.int32),
     pos_out: wp.array2d(dtype=wp.int32),
@@ -214,9 +215,10 @@ def pair_fill_kernel(
             p = scan[k * nbr_out.shape[0] + o] - 1
             pair_in[p] = i
             pair_out[p] = o
-            pos_out[o, k] = p
-            pos_in[i, k] = p
-        else:
+            if with_positions != 0:
+                pos_out[o, k] = p
+                pos_in[i, k] = p
+        elif with_positions != 0:
             pos_out[o, k] = -1
 
 

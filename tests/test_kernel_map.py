@@ -70,7 +70,7 @@ def test_conv_map_sites_and_pairs(device, ks, st, pad, dil):
 def test_pair_lists_match_table(device):
     _, idx = _sites(4)
     m = build_conv_map(idx.to(device), [7, 6, 5], 2, 3, 2, 1, 1)
-    pl = m.pairs()
+    pl = m.pairs(positions=True)
     nbr = m.nbr_out.cpu()
     o, k = (nbr.t() >= 0).nonzero(as_tuple=True)[1], (nbr.t() >= 0).nonzero(as_tuple=True)[0]
     # offset-major, ascending output within an offset
@@ -85,6 +85,8 @@ def test_pair_lists_match_table(device):
     pos_in = torch.full((len(idx), m.kernel_volume), -1, dtype=torch.int32)
     pos_in[nbr[o, k].long(), k] = p
     assert torch.equal(pl.pos_in.cpu(), pos_in)
+    bare = build_conv_map(idx.to(device), [7, 6, 5], 2, 3, 2, 1, 1).pairs()
+    assert bare.pos_out is None and torch.equal(bare.pair_in, pl.pair_in) and bare.offsets == pl.offsets
 
 
 def test_maps_are_deterministic(device):

@@ -131,6 +131,18 @@ def test_empty_offsets_and_single_voxel(device, algo):
 
 
 @pytest.mark.parametrize("algo", ALGORITHMS)
+def test_empty_input(device, algo):
+    empty = torch.zeros((0, 4), dtype=torch.int32, device=device)
+    x = torch.zeros((0, CIN), device=device, requires_grad=True)
+    w = torch.randn(COUT, 3, 3, 3, CIN, device=device, requires_grad=True)
+    for kmap in (build_subm_map(empty, SHAPE, BATCH, 3), build_conv_map(empty, SHAPE, BATCH, 3, 2, 1)):
+        y = sparse_conv(x, w, None, kmap, algo=algo)
+        assert y.shape == (0, COUT)
+        gx, gw = torch.autograd.grad(y.sum(), (x, w), allow_unused=True)
+        assert gx.shape == (0, CIN) and bool((gw == 0).all())
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
 def test_gradcheck(device, algo):
     idx = _sites(3, shape=[4, 4, 3], density=0.35)
     for kmap, inverse in ((build_subm_map(idx.to(device), [4, 4, 3], BATCH, 3), False),

@@ -122,3 +122,22 @@ def test_inverse_conv_matches_spconv(spconv_cpu):
     assert list(ya.spatial_shape) == shape
     _assert_same_sites(ya, yb)
     _assert_same_grads(ours, theirs, xa, xb, ya, yb)
+
+
+def test_kernel1_follows_the_convolution_not_spconvs_reinterpretation(spconv_cpu):
+    features, indices, shape, batch = _scene(seed=5, channels=3)
+    ours = SubMConv3d(3, 5, 1)
+    theirs = spconv_cpu.SubMConv3d(3, 5, 1)
+    _, _, ya, yb = _run_both(ours, theirs, features, indices, shape, batch)
+    w = ours.weight.detach()
+    dense = features @ w.reshape(5, 3).t() + ours.bias.detach()
+    torch.testing.assert_close(ya.features, dense, atol=TOL, rtol=TOL)
+    # spconv 2.3.8 reads the KRSC weight of a 1x1 conv as a (Cin, Cout) matrix
+    torch.testing.assert_close(yb.features, features @ w.reshape(3, 5) + ours.bias.detach(), atol=TOL, rtol=TOL)
+    # the documented conversion reproduces spconv's outputs with this engine
+    converted = SubMConv3d(3, 5, 1)
+    with torch.no_grad():
+        converted.weight.copy_(w.reshape(3, 5).t().reshape(w.shape))
+        converted.bias.copy_(ours.bias)
+    yc = converted(SparseTensor(features, indices, shape, batch))
+    torch.testing.assert_close(yc.features, yb.features, atol=TOL, rtol=TOL)

@@ -21,7 +21,7 @@ Algorithms (same results up to float rounding order; pick with `algo=` or set_de
                straight into tiles, products accumulated in float32 tiles, offsets empty for a
                whole tile skipped; dgrad the same on the transposed map, wgrad gather-gather.
                Meant for CUDA (cuBLASDx tiles); on the CPU it is correct but slow.
-Neither uses float atomics: every sum runs in a fixed order, so results are bitwise identical
+None of them uses float atomics: every sum runs in a fixed order, so results are bitwise identical
 run to run (the deterministic mode is the only mode). Sums accumulate in float32 (float64
 for float64 features); float16 / bfloat16 features are accepted on CUDA, and under
 torch.autocast("cuda") features and weights are cast to the autocast dtype.
@@ -207,12 +207,13 @@ class _Side:
         # pair lists are built lazily: im2col and the warp_tiles forward never need them
         if name not in ("gather_in", "gather_out", "pos_fwd", "pos_bwd", "offsets"):
             raise AttributeError(name)
-        pl, inv = self.kmap.pairs(), self.inverse
+        pl, inv = self.kmap.pairs(positions=name.startswith("pos")), self.inverse
         self.gather_in = pl.pair_out if inv else pl.pair_in
         self.gather_out = pl.pair_in if inv else pl.pair_out
-        self.pos_fwd = pl.pos_in if inv else pl.pos_out
-        self.pos_bwd = pl.pos_out if inv else pl.pos_in
         self.offsets = pl.offsets
+        if pl.pos_out is not None:
+            self.pos_fwd = pl.pos_in if inv else pl.pos_out
+            self.pos_bwd = pl.pos_out if inv else pl.pos_in
         return getattr(self, name)
 
 

@@ -64,14 +64,15 @@ class PairList:
     """The map as pairs grouped by offset: pairs offsets[k]:offsets[k+1] belong to offset k.
 
     pair_in / pair_out are the input / output rows of each pair; pos_out[o, k] and
-    pos_in[i, k] give the pair index of (output o, offset k) and (input i, offset k), -1 where
-    there is none, which lets a gather-GEMM result be reduced per site without atomics.
+    pos_in[i, k] (built on request) give the pair index of (output o, offset k) and (input i,
+    offset k), -1 where there is none, which lets a gather-GEMM result be reduced per site
+    without atomics.
     """
     pair_in: torch.Tensor
     pair_out: torch.Tensor
-    pos_out: torch.Tensor
-    pos_in: torch.Tensor
     offsets: list[int]
+    pos_out: torch.Tensor | None = None
+    pos_in: torch.Tensor | None = None
 
 
 @dataclass
@@ -105,9 +106,10 @@ class KernelMap:
     def num_out(self) -> int:
         return self.nbr_out.shape[0]
 
-    def pairs(self) -> PairList:
-        if self._pairs is None:
-            self._pairs = build_pairs(self.nbr_out, self.num_in)
+    def pairs(self, positions: bool = False) -> PairList:
+        """The pair lists (cached); `positions` also builds pos_out / pos_in."""
+        if self._pairs is None or (positions and self._pairs.pos_out is None):
+            self._pairs = build_pairs(self.nbr_out, self.num_in, positions)
         return self._pairs
 
     def same_conv(self, kernel_size, stride, padding, dilation) -> bool:
@@ -235,15 +237,18 @@ def build_conv_map(indices: torch.Tensor, spatial_shape, batch_size: int, kernel
                      nbr_out, nbr_in)
 
 
-def build_pairs(nbr_out: torch.Tensor, num_in: int) -> PairList:
+def build_pairs(nbr_out: torch.Tensor, num_in: int, positions: bool = True) -> PairList:
     """Compact a neighbour table into per-offset pair lists (flags -> scan -> fill)."""
     device = _arrays.device_of(nbr_out)
     n_out, kv = nbr_out.shape
     dev = nbr_out.device
     flags = torch.empty(n_out * kv, dtype=torch.int32, device=dev)
     scan = torch.empty_like(flags)
-    pos_out = torch.empty((n_out, kv), dtype=torch.int32, device=dev)
-    pos_in = torch.full((num_in, kv), -1, dtype=torch.int32, device=dev)
+    if positions:
+        pos_out = torch.empty((n_out, kv), dtype=torch.int32, device=dev)
+        pos_in = torch.full((num_in, kv), -1, dtype=torch.int32, device=dev)
+    else:  # placeholders the kernel never touches
+        pos_out = pos_in = torch.empty((1, 1), dtype=torch.int32, device=dev)
     per, chunks = offsets_per_thread(device, kv)
     with _arrays.torch_stream(device, nbr_out):
         if n_out:
@@ -257,6 +262,9 @@ def build_pairs(nbr_out: torch.Tensor, num_in: int) -> PairList:
         pair_in = torch.empty(total, dtype=torch.int32, device=dev)
         pair_out = torch.empty(total, dtype=torch.int32, device=dev)
         if n_out:
-            wp.launch(K.pair_fill_kernel, dim=(n_out, chunks), inputs=[_wp(nbr_out), _wp(scan), per],
+            wp.launch(K.pair_fill_kernel, dim=(n_out, chunks), inputs=[_wp(nbr_out), _wp(scan), per, int(positions)],
                       outputs=[_wp(pair_in), _wp(pair_out), _wp(pos_out), _wp(pos_in)], device=device)
-    return PairList(pair_in, pair_out, pos_out, pos_in, [0] + [int(e) for e in ends])
+    offsets = [0] + [int(e) for e in ends]
+    if not positions:
+        return PairList(pair_in, pair_out, offsets)
+    return PairList(pair_in, pair_out, offsets, pos_out, pos_in)
