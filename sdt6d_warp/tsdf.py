@@ -53,7 +53,7 @@ from __future__ import annotations
 import contextlib
 import math
 import sys
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import warp as wp
@@ -628,10 +628,14 @@ class SparseTSDF:
                 wp.launch(_x.join_points_sdf, dim=m, inputs=[centres, tsdf], outputs=[out])
         return _arrays.from_warp(out, kind)
 
-    def extract_point_cloud(self, weight_threshold: float = 1.0, max_step: float = 2.5, kind: str | None = None):
-        """Surface points (N, 3) and unit normals (N, 3) at the zero crossings of the voxels'
-        nearest observations (nearest_observations(); the averaged TSDF is not used, see the
-        module docstring).
+    def extract_point_cloud(self, weight_threshold: float = 1.0, max_step: float = 2.5, kind: str | None = None,
+                            field: str = "nearest"):
+        """Surface points (N, 3) and unit normals (N, 3) at the zero crossings of a voxel field.
+
+        field="nearest" (default) reads the voxels' nearest observations (nearest_observations(),
+        see the module docstring: exact on clean multi-view depth, within half a voxel on the
+        analytic tests); field="tsdf" reads Open3D's averaged TSDF (the zero set Open3D
+        extracts, smoother under sensor noise but biased where views disagree about occlusion).
 
         A point lies on each edge between neighbouring voxels (also across block borders) whose
         nearest observations change sign, both with weight >= weight_threshold, where the two
@@ -642,12 +646,15 @@ class SparseTSDF:
         """
         if not (max_step > 0):
             raise ValueError(f"max_step must be a positive number of voxels, got {max_step}")
+        fields = {"nearest": self._nearest, "tsdf": self._tsdf}
+        if field not in fields:
+            raise ValueError(f"field must be 'nearest' or 'tsdf', got {field!r}")
         from .kernels import tsdf_extract as _x
 
         kind = kind or self._kind
         n = self._num_blocks * self.block_resolution ** 3
         t = self.table
-        common = [self._nearest, self._weight, t.table_keys, t.table_values, self._block_coords,
+        common = [fields[field], self._weight, t.table_keys, t.table_values, self._block_coords,
                   self.block_resolution]
         step = float(max_step) * self.voxel_size / self.trunc  # voxels -> phi
         with _stream_for(self.device, kind):

@@ -321,6 +321,23 @@ def test_extracted_surface_lies_on_the_analytic_surface(scene, device, activatio
     assert covered >= 0.99, f"{100 * covered:.2f}% of the visible surface within one voxel"
 
 
+def test_averaged_tsdf_field_extraction(scene, device):
+    """field="tsdf" extracts Open3D's averaged zero set: on the surface in the median, and it is
+    exactly the zero set of the values voxels() returns (crossings between sign changes)."""
+    Ks, Ts, depths = scene
+    vol = SparseTSDF(VOXEL, max_blocks=8000, device=device)
+    vol.integrate_views(depths, Ks, Ts, depth_scale=1.0)
+    points, normals = (as_np(a) for a in vol.extract_point_cloud(field="tsdf", max_step=8.0))
+    assert len(points) > 2000
+    dist = true_distance(points.astype(np.float64))
+    assert np.median(dist) < 0.25 * VOXEL
+    # away from the sphere's shadow every view agrees, so the average is exact there too
+    open_floor = np.linalg.norm(points[:, :2] - SPHERE_C[:2], axis=1) > SPHERE_R + 8 * VOXEL * 2
+    assert open_floor.sum() > 300 and dist[open_floor].max() < 0.5 * VOXEL
+    with pytest.raises(ValueError, match="field must be"):
+        vol.extract_point_cloud(field="mean")
+
+
 def test_extraction_crosses_block_borders(scene, device):
     """Zero crossings on edges that join two blocks are extracted (found through the table)."""
     Ks, Ts, depths = scene
