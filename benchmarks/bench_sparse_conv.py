@@ -27,6 +27,7 @@ import numpy as np
 import torch
 
 from sdt6d_warp import _arrays
+from sdt6d_warp.sparse import functional
 from sdt6d_warp.sparse.functional import ALGORITHMS, TILE_M, _tile_tables, sparse_conv
 from sdt6d_warp.sparse.kernel_map import build_subm_map
 
@@ -85,6 +86,7 @@ def sphere_shell_scene(target: int = 1_000_000, voxel: float = 0.002) -> np.ndar
 
 
 SCENES = {
+    "bin4mm": lambda: bin_scene(0.004),  # a quick smoke test, not in the default list
     "bin2mm": lambda: bin_scene(0.002),
     "bin1.25mm": lambda: bin_scene(0.00125),
     "shell1m": lambda: sphere_shell_scene(),
@@ -239,13 +241,16 @@ def run_scene(name, coords, args, device, anchors, rows):
                         tfb = timed(fwd_bwd, device, w_, r_)
                         tr = timed(rebuilt, device, w_, r_) if rebuilt is not None else float("nan")
                 except Exception as e:  # one failing variant must not hide the others' figures
-                    print(f"{dtype_name} C={c:<4d} {label:<22s} FAILED: {type(e).__name__}: {e}", flush=True)
+                    print(f"{dtype_name} C={c:<4d} {label:<30s} FAILED: {type(e).__name__}: {e}", flush=True)
                     return
                 rows.append((name, n, dtype_name, c, "SubM k3", label, tf, tfb, tr))
-                print(f"{dtype_name} C={c:<4d} {label:<22s} fwd {tf:10.3f} ms   fwd+bwd {tfb:10.3f} ms   "
+                print(f"{dtype_name} C={c:<4d} {label:<30s} fwd {tf:10.3f} ms   fwd+bwd {tfb:10.3f} ms   "
                       f"fwd, map rebuilt {tr:10.3f} ms", flush=True)
 
-            for algo in args.algos:
+            variants = [(a, None) for a in args.algos if a != "warp_tiles"]
+            if "warp_tiles" in args.algos:
+                variants += [("warp_tiles", cfg) for cfg in args.tile_configs]
+            for algo, cfg in variants:
                 def fwd(algo=algo):
                     return sparse_conv(x, w, b, kmap, algo=algo)
 
@@ -255,7 +260,11 @@ def run_scene(name, coords, args, device, anchors, rows):
                 def rebuilt(algo=algo):
                     m = build_subm_map(indices, shape, 1, 3)
                     return sparse_conv(x, w, b, m, algo=algo)
-                record(f"sdt6d-warp {algo}", fwd, fwd_bwd, rebuilt)
+                label = f"sdt6d-warp {algo}"
+                if cfg is not None:  # tile rows x threads per block of the warp_tiles kernel
+                    functional.TILE_M, functional.TILE_BLOCK_DIM = cfg
+                    label += f" {cfg[0]}x{cfg[1]}"
+                record(label, fwd, fwd_bwd, rebuilt)
 
             if "torch" in args.anchors:
                 offsets = pl.offsets
@@ -291,12 +300,14 @@ def run_scene(name, coords, args, device, anchors, rows):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
-    p.add_argument("--scenes", default=",".join(SCENES), help=f"comma list of {list(SCENES)}")
+    p.add_argument("--scenes", default="bin2mm,bin1.25mm,shell1m", help=f"comma list of {list(SCENES)}")
     p.add_argument("--channels", default="16,64,128")
     p.add_argument("--dtypes", default="fp32,fp16", help="fp32 and/or fp16 (fp16 on CUDA only)")
     p.add_argument("--algos", default=None,
                    help=f"comma list of {list(ALGORITHMS)} (default: all; warp_tiles only on CUDA, its CPU path is slow)")
     p.add_argument("--anchors", default="torch,spconv,spconv-triton")
+    p.add_argument("--tile-configs", default="64x128",
+                   help="warp_tiles variants as TILE_Mxblock_dim, comma separated (e.g. 32x64,64x128,128x256)")
     p.add_argument("--warmup", type=int, default=None)
     p.add_argument("--reps", type=int, default=None)
     p.add_argument("--threads", type=int, default=None, help="torch threads for this engine and torch (CPU)")
@@ -310,6 +321,7 @@ def main(argv=None) -> int:
         if a not in ALGORITHMS:
             p.error(f"--algos: {a!r} is not one of {ALGORITHMS}")
     args.anchors = args.anchors.split(",")
+    args.tile_configs = [tuple(int(v) for v in cfg.split("x")) for cfg in args.tile_configs.split(",")]
     args.warmup = args.warmup if args.warmup is not None else (5 if cuda else 1)
     args.reps = args.reps if args.reps is not None else (20 if cuda else 3)
     if args.threads:

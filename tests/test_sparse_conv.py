@@ -204,6 +204,22 @@ def test_modules_chain_and_key_reuse(device):
     assert all(p.grad is not None for p in net.parameters())
 
 
+def test_strided_conv_grid_frame(device):
+    # output voxels are stride x larger and centred on their receptive fields
+    idx = torch.tensor([[0, 3, 2, 6]], dtype=torch.int32, device=device)
+    x = SparseTensor(torch.ones(1, 1, device=device), idx, [8, 8, 8], 1, voxel_size=0.01, origin=(0.1, 0.2, 0.3))
+    y = SparseConv3d(1, 1, 2, 2, indice_key="a").to(device)(x)
+    assert y.voxel_size == 0.02 and y.origin == (0.1, 0.2, 0.3)  # k = s = 2: the coarse grid of the fine one
+    z = SparseConv3d(1, 1, 3, 2, 1, indice_key="b").to(device)(x)
+    assert z.voxel_size == 0.02
+    assert z.indices[:, 1:].tolist() == [[1, 1, 3], [2, 1, 3]]  # x = 3 lies in the windows of 1 and 2
+    for row in z.indices[:, 1:].tolist():
+        for axis, v in enumerate(row):
+            # output v covers input sites 2v-1 .. 2v+1, centred on site 2v
+            centre = z.origin[axis] + (v + 0.5) * 0.02
+            assert abs(centre - (x.origin[axis] + (2 * v + 0.5) * 0.01)) < 1e-12
+
+
 def test_module_errors(device):
     idx = _sites(12).to(device)
     x = SparseTensor(torch.randn(len(idx), CIN, device=device), idx, SHAPE, BATCH)
