@@ -261,9 +261,10 @@ def run_scene(name, coords, args, device, anchors, rows):
                     m = build_subm_map(indices, shape, 1, 3)
                     return sparse_conv(x, w, b, m, algo=algo)
                 label = f"sdt6d-warp {algo}"
-                if cfg is not None:  # tile rows x threads per block of the warp_tiles kernel
-                    functional.TILE_M, functional.TILE_BLOCK_DIM = cfg
-                    label += f" {cfg[0]}x{cfg[1]}"
+                if cfg is not None:  # tile rows x threads per block (x input-channel step) of warp_tiles
+                    functional.TILE_M, functional.TILE_BLOCK_DIM = cfg[0], cfg[1]
+                    functional.TILE_K_MAX = cfg[2] if len(cfg) > 2 else 32
+                    label += " " + "x".join(map(str, cfg))
                 record(label, fwd, fwd_bwd, rebuilt)
 
             if "torch" in args.anchors:
@@ -306,8 +307,9 @@ def main(argv=None) -> int:
     p.add_argument("--algos", default=None,
                    help=f"comma list of {list(ALGORITHMS)} (default: all; warp_tiles only on CUDA, its CPU path is slow)")
     p.add_argument("--anchors", default="torch,spconv,spconv-triton")
-    p.add_argument("--tile-configs", default="64x128",
-                   help="warp_tiles variants as TILE_Mxblock_dim, comma separated (e.g. 32x64,64x128,128x256)")
+    p.add_argument("--tile-configs", default="64x128,128x256",
+                   help="warp_tiles variants as TILE_M x block_dim [x max channel step], comma separated "
+                        "(e.g. 32x64,64x128,64x128x64,128x256); each compiles its own kernels")
     p.add_argument("--warmup", type=int, default=None)
     p.add_argument("--reps", type=int, default=None)
     p.add_argument("--threads", type=int, default=None, help="torch threads for this engine and torch (CPU)")

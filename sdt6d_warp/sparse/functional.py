@@ -327,8 +327,11 @@ def _backward_im2col(x, w3, g, side, need_dx, need_dw):
     return dx, dw
 
 
-TILE_M = 64  # output rows per thread block of the warp_tiles algorithm
+# warp_tiles kernel shape: output rows per thread block, threads per block, and the largest
+# input-channel step per tile product (output channels per block: 16, 32 or 64)
+TILE_M = 64
 TILE_BLOCK_DIM = 128
+TILE_K_MAX = 32
 
 
 def _tile_tables(kmap: KernelMap, nbr: torch.Tensor):
@@ -369,7 +372,7 @@ def implicit_gemm(x: torch.Tensor, w: torch.Tensor, kmap: KernelMap, nbr: torch.
     if n == 0:
         return out
     nbr_t, mask, out_rows = _tile_tables(kmap, nbr)
-    tile_n, tile_k = _tile_size(cout), min(32, _tile_size(x.shape[1]))
+    tile_n, tile_k = _tile_size(cout), min(TILE_K_MAX, _tile_size(x.shape[1]))
     kernel = sparse_tiles.implicit_gemm_kernel(TILE_M, tile_n, tile_k, wp.float64 if acc == torch.float64 else wp.float32)
     device = _arrays.device_of(x)
     with _arrays.torch_stream(device, x):
