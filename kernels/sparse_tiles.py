@@ -49,3 +49,39 @@ def implicit_gemm_kernel(tile_m: int, tile_n: int, tile_k: int, acc_dtype=wp.flo
 
         _KERNELS[key] = implicit_gemm
     return _KERNELS[key]
+
+
+def wgrad_kernel(tile_m: int, tile_n: int, tile_k: int, acc_dtype=wp.float32):
+    """dW_k = sum_o X[nbr_t[k, o]]^T dY[out_rows[o]] over the row tiles of one split:
+    launch_tiled over (offsets, input x output channel tiles, splits); the partial sums of the
+    splits are added afterwards in a fixed order, so the result is deterministic."""
+    key = ("wgrad", tile_m, tile_n, tile_k, acc_dtype)
+    if key not in _KERNELS:
+
+        @wp.kernel(enable_backward=False, module="unique")
+        def wgrad(
+            x: wp.array2d(dtype=Any),
+            g: wp.array2d(dtype=Any),
+            nbr_t: wp.array2d(dtype=wp.int32),
+            tile_mask: wp.array2d(dtype=wp.int32),
+            out_rows: wp.array(dtype=wp.int32),
+            tiles_per_split: int,
+            dw: wp.array4d(dtype=acc_dtype),
+        ):
+            k, channel_tile, split = wp.tid()
+            co_tiles = (g.shape[1] + tile_n - 1) / tile_n
+            ci = channel_tile / co_tiles
+            co = channel_tile - ci * co_tiles
+            acc = wp.tile_zeros(shape=(tile_k, tile_n), dtype=acc_dtype)
+            t0 = split * tiles_per_split
+            for t in range(t0, wp.min(t0 + tiles_per_split, tile_mask.shape[0])):
+                if tile_mask[t, k] != 0:
+                    rows = wp.tile_load(nbr_t[k], shape=tile_m, offset=t * tile_m)
+                    a = wp.tile_load_indexed(x, indices=rows, shape=(tile_m, tile_k), offset=(0, ci * tile_k), axis=0)
+                    dest = wp.tile_load(out_rows, shape=tile_m, offset=t * tile_m)
+                    b = wp.tile_load_indexed(g, indices=dest, shape=(tile_m, tile_n), offset=(0, co * tile_n), axis=0)
+                    wp.tile_matmul(wp.tile_transpose(a), b, acc)
+            wp.tile_store(dw[split, k], acc, offset=(ci * tile_k, co * tile_n))
+
+        _KERNELS[key] = wgrad
+    return _KERNELS[key]

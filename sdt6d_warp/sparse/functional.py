@@ -19,7 +19,9 @@ Algorithms (same results up to float rounding order; pick with `algo=` or set_de
                multiplies the empty offsets too.
   warp_tiles   fused implicit GEMM in Warp tiles (kernels/sparse_tiles.py): rows gathered
                straight into tiles, products accumulated in float32 tiles, offsets empty for a
-               whole tile skipped; dgrad the same on the transposed map, wgrad gather-gather.
+               whole tile skipped; dgrad the same on the transposed map, wgrad by a tile kernel
+               over (offset, channel tiles, row-tile splits) whose partial sums are added in
+               a fixed order.
                Meant for CUDA (cuBLASDx tiles); on the CPU it is correct but slow.
 None of them uses float atomics: every sum runs in a fixed order, so results are bitwise identical
 run to run (the deterministic mode is the only mode). Sums accumulate in float32 (float64
@@ -383,6 +385,35 @@ def implicit_gemm(x: torch.Tensor, w: torch.Tensor, kmap: KernelMap, nbr: torch.
     return out
 
 
+TILE_WGRAD_BLOCKS = 512  # thread blocks the wgrad kernel aims for (by splitting the row tiles)
+
+
+def implicit_wgrad(x: torch.Tensor, g: torch.Tensor, kmap: KernelMap, nbr: torch.Tensor) -> torch.Tensor:
+    """dW [K, Cin, Cout] = sum_o x[nbr[o, k]]^T g[o] by the Warp tile kernel."""
+    from ..kernels import sparse_tiles
+
+    kv, cin, cout = nbr.shape[1], x.shape[1], g.shape[1]
+    acc = _accum_dtype(x.dtype)
+    if nbr.shape[0] == 0:
+        return torch.zeros((kv, cin, cout), dtype=acc, device=x.device)
+    nbr_t, mask, out_rows = _tile_tables(kmap, nbr)
+    tile_n, tile_k = _tile_size(cout), min(TILE_K_MAX, _tile_size(cin))
+    channel_tiles = -(-cin // tile_k) * -(-cout // tile_n)
+    tiles = mask.shape[0]
+    device = _arrays.device_of(x)
+    splits = max(1, min(tiles, -(-TILE_WGRAD_BLOCKS // (kv * channel_tiles))))
+    per_split = -(-tiles // splits)
+    splits = -(-tiles // per_split)
+    partial = torch.empty((splits, kv, cin, cout), dtype=acc, device=x.device)
+    kernel = sparse_tiles.wgrad_kernel(TILE_M, tile_n, tile_k, wp.float64 if acc == torch.float64 else wp.float32)
+    with _arrays.torch_stream(device, x):
+        wp.launch_tiled(kernel, dim=(kv, channel_tiles, splits),
+                        inputs=[wp.from_torch(x.detach()), wp.from_torch(g.detach()), wp.from_torch(nbr_t),
+                                wp.from_torch(mask), wp.from_torch(out_rows), per_split],
+                        outputs=[wp.from_torch(partial)], block_dim=TILE_BLOCK_DIM, device=device)
+    return partial.sum(0) if splits > 1 else partial[0]
+
+
 def _forward_warp_tiles(x, w3, bias, side):
     out = implicit_gemm(x, w3.permute(1, 2, 0).contiguous(), side.kmap, side.nbr_fwd)
     if bias is not None:
@@ -394,9 +425,8 @@ def _backward_warp_tiles(x, w3, g, side, need_dx, need_dw):
     dx = dw = None
     if need_dx:
         dx = implicit_gemm(g, w3.permute(1, 0, 2).contiguous(), side.kmap, side.nbr_bwd).to(x.dtype)
-    if need_dw:  # gather-gather over the pair lists, one matmul per offset
-        dw = _offset_wgrad(gather_rows(x, side.gather_in), gather_rows(g, side.gather_out), side.offsets,
-                           x.shape[1], g.shape[1])
+    if need_dw:
+        dw = implicit_wgrad(x, g, side.kmap, side.nbr_fwd)
     return dx, dw
 
 
