@@ -3,9 +3,10 @@
 Follows spconv's SparseConvTensor convention: `indices` is (N, 4) int32 [batch, x, y, z] with
 non-negative integer sites on this tensor's own grid of `spatial_shape` (X, Y, Z); each layer's
 output lives on its own grid. `features` is (N, C). Kernel maps built by convolutions are cached
-in `indice_dict` under the layer's `indice_key`; the dict is shared (not copied) by tensors
-derived with replace_feature() and by the outputs of layers, so layers sharing a key reuse one
-map and an inverse convolution finds the map of the strided convolution it undoes.
+in `indice_dict` under the layer's `indice_key`; tensors derived with replace_feature() share
+the dict, and a convolution's output carries a copy of its input's dict plus the map it built
+(as in spconv, so parallel branches do not see each other's keys). Layers sharing a key thus
+reuse one map and an inverse convolution finds the map of the strided convolution it undoes.
 """
 from __future__ import annotations
 
