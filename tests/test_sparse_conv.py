@@ -131,6 +131,22 @@ def test_empty_offsets_and_single_voxel(device, algo):
 
 
 @pytest.mark.parametrize("algo", ALGORITHMS)
+def test_unaligned_features(device, algo):
+    # a view starting 4 bytes into its storage cannot take the 16- or 64-byte word paths
+    idx = _sites(14).to(device)
+    kmap = build_subm_map(idx, SHAPE, BATCH, 3)
+    g = torch.Generator().manual_seed(5)
+    flat = torch.randn(len(idx) * 16 + 1, generator=g).to(device)
+    unaligned = flat[1:].view(len(idx), 16)
+    assert unaligned.data_ptr() % 16 != 0
+    w = torch.randn(8, 3, 3, 3, 16, generator=g).to(device)
+    b = torch.randn(8, generator=g).to(device)
+    # (BLAS may pick another kernel for an unaligned operand, so equal to rounding, not bitwise)
+    torch.testing.assert_close(sparse_conv(unaligned, w, b, kmap, algo=algo),
+                               sparse_conv(unaligned.clone(), w, b, kmap, algo=algo), atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("algo", ALGORITHMS)
 def test_empty_input(device, algo):
     empty = torch.zeros((0, 4), dtype=torch.int32, device=device)
     x = torch.zeros((0, CIN), device=device, requires_grad=True)

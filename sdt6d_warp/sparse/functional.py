@@ -61,22 +61,22 @@ def _accum_dtype(dtype: torch.dtype) -> torch.dtype:
     return torch.float64 if dtype == torch.float64 else torch.float32
 
 
-def _widest(row_bytes: int, device: str) -> int:
-    """Bytes moved per element: 64 on the CPU, 16 on CUDA (coalesced), where rows allow."""
-    for size in ((16,) if device.startswith("cuda") else (64, 16)):
-        if row_bytes % size == 0:
-            return size
-    return 4 if row_bytes % 4 == 0 else 2
+def _word_size(*tensors: torch.Tensor) -> int:
+    """Bytes moved per element when copying rows between `tensors` (same row width): 64 on
+    the CPU and 16 on CUDA (coalesced) where the rows and every data address allow, else 4 or 2."""
+    t = tensors[0]
+    row_bytes = t.shape[1] * t.element_size()
+    sizes = (16, 4, 2) if t.is_cuda else (64, 16, 4, 2)
+    return next(size for size in sizes if row_bytes % size == 0 and all(u.data_ptr() % size == 0 for u in tensors))
 
 
 _WORD = {64: K.vec16i, 16: wp.vec4i}
 
 
-def _words(t: torch.Tensor) -> wp.array:
-    """The rows of a contiguous 2-D tensor as a Warp array of raw words (64 to 2 bytes)."""
+def _words(t: torch.Tensor, size: int) -> wp.array:
+    """The rows of a contiguous 2-D tensor as a Warp array of raw words of `size` bytes."""
     t = t.detach()
     row_bytes = t.shape[1] * t.element_size()
-    size = _widest(row_bytes, _arrays.device_of(t))
     if size in _WORD:
         return wp.from_torch(t.view(torch.int32).view(t.shape[0], row_bytes // size, size // 4), dtype=_WORD[size])
     return wp.from_torch(t.view(torch.int32) if size == 4 else t.view(torch.int16))
@@ -85,10 +85,13 @@ def _words(t: torch.Tensor) -> wp.array:
 _VECTOR = {(torch.float32, 16): K.vec16f, (torch.float32, 4): wp.vec4f, (torch.float64, 4): wp.vec4d}
 
 
-def _lane_count(dtype: torch.dtype, channels: int, device: str) -> int:
-    """Channels summed per element by the reduce / scatter kernels (16, 4 or 1)."""
+def _lane_count(t: torch.Tensor, *others: torch.Tensor) -> int:
+    """Channels summed per element by the reduce / scatter kernels (16, 4 or 1): the widest
+    vector that divides the channels and the data addresses of every tensor involved."""
+    device = _arrays.device_of(t)
     for lanes in ((4,) if device.startswith("cuda") else (16, 4)):
-        if (dtype, lanes) in _VECTOR and channels % lanes == 0:
+        if (t.dtype, lanes) in _VECTOR and t.shape[-1] % lanes == 0 and all(
+                u.dtype == t.dtype and u.data_ptr() % (lanes * u.element_size()) == 0 for u in (t, *others)):
             return lanes
     return 1
 
@@ -118,7 +121,8 @@ def gather_rows(x: torch.Tensor, idx: torch.Tensor, out: torch.Tensor | None = N
     if out is None:
         out = torch.empty((idx.shape[0], x.shape[1]), dtype=x.dtype, device=x.device)
     if out.numel():
-        src, dst = _words(x), _words(out)
+        size = _word_size(x, out)
+        src, dst = _words(x, size), _words(out, size)
         device = _arrays.device_of(x)
         threads, width = _split(dst.shape[1], device)
         blocks, rows = _row_blocks(dst.shape[0], device)
@@ -133,8 +137,9 @@ def im2col(x: torch.Tensor, nbr: torch.Tensor, row0: int, rows: int) -> torch.Te
     kv = nbr.shape[1]
     out = torch.empty((rows, kv * x.shape[1]), dtype=x.dtype, device=x.device)
     if out.numel():
-        src = _words(x)
-        dst = _words(out.view(rows * kv, x.shape[1]))
+        size = _word_size(x, out)
+        src = _words(x, size)
+        dst = _words(out.view(rows * kv, x.shape[1]), size)
         dst = dst.reshape((rows, kv * src.shape[1]))
         device = _arrays.device_of(x)
         threads, width = _split(src.shape[1], device)
@@ -154,7 +159,7 @@ def reduce_pairs(products: torch.Tensor, pos: torch.Tensor, bias: torch.Tensor |
         if products.shape[0] == 0:  # no pairs at all: a 1-row dummy keeps the launch valid
             products = torch.zeros((1, c), dtype=products.dtype, device=products.device)
         device = _arrays.device_of(products)
-        lanes = _lane_count(acc, c, device) if products.dtype == acc else 1
+        lanes = _lane_count(out, products, b)
         threads, width = _split(c // lanes, device)
         with _arrays.torch_stream(device, products):
             wp.launch(K.reduce_pairs_kernel, dim=(n, threads),
@@ -167,12 +172,13 @@ def scatter_add(acc: torch.Tensor, idx: torch.Tensor, src: torch.Tensor) -> None
     """acc[idx[p]] += src[p] in place; idx must be distinct (the pairs of one offset)."""
     if src.numel():
         device = _arrays.device_of(acc)
-        lanes = _lane_count(acc.dtype, acc.shape[1], device) if src.dtype == acc.dtype else 1
+        src = src.contiguous()
+        lanes = _lane_count(acc, src)
         threads, width = _split(acc.shape[1] // lanes, device)
         blocks, rows = _row_blocks(src.shape[0], device)
         with _arrays.torch_stream(device, acc):
             wp.launch(K.scatter_add_kernel, dim=(blocks, threads),
-                      inputs=[_lanes(src.contiguous(), lanes), wp.from_torch(idx), rows, width],
+                      inputs=[_lanes(src, lanes), wp.from_torch(idx), rows, width],
                       outputs=[_lanes(acc, lanes)], device=device)
 
 
