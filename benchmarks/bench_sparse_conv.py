@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import platform
 import statistics
 import sys
 import time
@@ -30,6 +29,7 @@ from sdt6d_warp import _arrays
 from sdt6d_warp.sparse import functional
 from sdt6d_warp.sparse.functional import ALGORITHMS, TILE_M, _tile_tables, sparse_conv
 from sdt6d_warp.sparse.kernel_map import build_subm_map
+from _common import device_name  # noqa: E402
 
 
 # ---------------------------------------------------------------------------------------------
@@ -95,19 +95,6 @@ SCENES = {
 
 # ---------------------------------------------------------------------------------------------
 # timing
-def device_name(device: str) -> str:
-    if device.startswith("cuda"):
-        return torch.cuda.get_device_name(torch.device(device))
-    name = platform.processor()
-    if not name:
-        try:
-            with open("/proc/cpuinfo") as f:
-                name = next(line.split(":", 1)[1].strip() for line in f if line.startswith("model name"))
-        except (OSError, StopIteration):
-            name = platform.machine()
-    return f"CPU: {name}"
-
-
 def _sync(device: str) -> None:
     if device.startswith("cuda"):
         torch.cuda.synchronize(torch.device(device))
