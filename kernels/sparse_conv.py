@@ -8,14 +8,19 @@ The dense products run in torch (cuBLAS / the CPU BLAS); these kernels move rows
   scatter_add_kernel   Y[idx[p]] += B[p] for the pairs of ONE offset, whose targets are distinct,
                        so plain (non-atomic) adds are race-free; offsets run one after another
 None uses float atomics, so results are bitwise reproducible. Feature rows are gathered as raw
-words (64 bytes at a time on the CPU and 16 on CUDA where the row allows it, else 32 or 16
-bits), so one kernel serves float16, bfloat16, float32 and float64; sums accumulate in float32
-(float64 for float64), 4 or 16 channels at a time where the products already have the
-accumulation dtype.
+words (256 or 64 bytes at a time on the CPU and 16 on CUDA where the row allows it, else 32 or
+16 bits), so one kernel serves float16, bfloat16, float32 and float64; sums accumulate in
+float32 (float64 for float64), 4, 16 or 64 channels at a time where the products already have
+the accumulation dtype. On the CPU a whole 64-channel float32 row as one value is what lets the
+compiler emit full-width vector loads, stores and adds: with 16-channel pieces in a loop of
+run-time length the gather and scatter ran 1.5-2x slower.
 
-Each thread handles `width` consecutive words or channels of a row (the gather and scatter:
-of `rows` consecutive rows): whole rows, all in one thread, on the CPU (whose backend runs
-threads as a serial loop, so fewer, longer threads cost less); one element on CUDA (coalesced). Every overload is declared up front, so the module compiles once.
+The gather and scatter work on pairs p0 .. p0 + count - 1 of a pair list into rows
+0 .. count - 1 of a buffer, so that a caller can walk one offset's pairs in cache-sized chunks
+through one buffer. Each thread handles `width` consecutive words or channels of a row (the
+gather and scatter: of `rows` consecutive rows): whole rows, all in one thread, on the CPU
+(whose backend runs threads as a serial loop, so fewer, longer threads cost less); one element
+on CUDA (coalesced). Every overload is declared up front, so the module compiles once.
 """
 from typing import Any
 
@@ -23,15 +28,20 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-# 64-byte rows move as one value on the CPU, where the compiler turns them into wide copies
+# 64- and 256-byte pieces of a row move as one value on the CPU, where the compiler turns them
+# into wide copies
 vec16i = wp.types.vector(length=16, dtype=wp.int32)
 vec16f = wp.types.vector(length=16, dtype=wp.float32)
+vec64i = wp.types.vector(length=64, dtype=wp.int32)
+vec64f = wp.types.vector(length=64, dtype=wp.float32)
 
 
 @wp.kernel
 def gather_rows_kernel(
     src: wp.array2d(dtype=Any),
     idx: wp.array(dtype=wp.int32),
+    p0: int,
+    count: int,
     rows: int,
     width: int,
     dst: wp.array2d(dtype=Any),
@@ -39,8 +49,8 @@ def gather_rows_kernel(
     block, chunk = wp.tid()
     w0 = chunk * width
     w1 = wp.min(w0 + width, dst.shape[1])
-    for p in range(block * rows, wp.min(block * rows + rows, dst.shape[0])):
-        j = idx[p]
+    for p in range(block * rows, wp.min(block * rows + rows, count)):
+        j = idx[p0 + p]
         if j >= 0:
             for w in range(w0, w1):
                 dst[p, w] = src[j, w]
@@ -96,6 +106,8 @@ def reduce_pairs_kernel(
 def scatter_add_kernel(
     src: wp.array2d(dtype=Any),
     idx: wp.array(dtype=wp.int32),
+    p0: int,
+    count: int,
     rows: int,
     width: int,
     dst: wp.array2d(dtype=Any),
@@ -103,14 +115,15 @@ def scatter_add_kernel(
     block, chunk = wp.tid()
     c0 = chunk * width
     c1 = wp.min(c0 + width, dst.shape[1])
-    for p in range(block * rows, wp.min(block * rows + rows, src.shape[0])):
-        j = idx[p]
+    for p in range(block * rows, wp.min(block * rows + rows, count)):
+        j = idx[p0 + p]
         for c in range(c0, c1):
             dst[j, c] = dst[j, c] + dst.dtype(src[p, c])
 
 
-for _word in (vec16i, wp.vec4i, wp.int32, wp.int16):
+for _word in (vec64i, vec16i, wp.vec4i, wp.int32, wp.int16):
     wp.overload(gather_rows_kernel, {"src": wp.array2d(dtype=_word), "dst": wp.array2d(dtype=_word)})
+for _word in (vec16i, wp.vec4i, wp.int32, wp.int16):
     wp.overload(im2col_kernel, {"src": wp.array2d(dtype=_word), "dst": wp.array2d(dtype=_word)})
 
 for _prod, _acc in ((wp.float16, wp.float32), (wp.bfloat16, wp.float32), (wp.float32, wp.float32),
@@ -118,3 +131,4 @@ for _prod, _acc in ((wp.float16, wp.float32), (wp.bfloat16, wp.float32), (wp.flo
     wp.overload(reduce_pairs_kernel, {"products": wp.array2d(dtype=_prod), "bias": wp.array(dtype=_acc),
                                       "out": wp.array2d(dtype=_acc)})
     wp.overload(scatter_add_kernel, {"src": wp.array2d(dtype=_prod), "dst": wp.array2d(dtype=_acc)})
+wp.overload(scatter_add_kernel, {"src": wp.array2d(dtype=vec64f), "dst": wp.array2d(dtype=vec64f)})

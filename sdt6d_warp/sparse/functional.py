@@ -43,6 +43,10 @@ ALGORITHMS = ("gather_mm", "offset_loop", "im2col", "warp_tiles")
 _DEFAULT_ALGO = {"cpu": "offset_loop", "cuda": "gather_mm"}
 # rows of an im2col chunk are capped so one chunk stays near this many bytes
 IM2COL_CHUNK_BYTES = 1 << 27
+# pairs of one offset_loop chunk on the CPU: about this many bytes of rows per buffer (a few
+# fit the L2 cache together), and no fewer rows than the minimum (host cost per chunk)
+CPU_CHUNK_BYTES = 1 << 20
+CPU_CHUNK_MIN_ROWS = 256
 
 
 def set_default_algo(algo: str, device_type: str | None = None) -> None:
@@ -61,16 +65,21 @@ def _accum_dtype(dtype: torch.dtype) -> torch.dtype:
     return torch.float64 if dtype == torch.float64 else torch.float32
 
 
-def _word_size(*tensors: torch.Tensor) -> int:
-    """Bytes moved per element when copying rows between `tensors` (same row width): 64 on
-    the CPU and 16 on CUDA (coalesced) where the rows and every data address allow, else 4 or 2."""
+def _word_size(*tensors: torch.Tensor, largest: int = 256) -> int:
+    """Bytes moved per element when copying rows between `tensors` (same row width): up to
+    `largest` (256 or 64) on the CPU and 16 on CUDA (coalesced) where the rows allow it, else 4
+    or 2. CUDA also needs every data address aligned to the word; the CPU only to the word's
+    scalars (its words are arrays of int32 or int16, which x86 loads unaligned)."""
     t = tensors[0]
     row_bytes = t.shape[1] * t.element_size()
-    sizes = (16, 4, 2) if t.is_cuda else (64, 16, 4, 2)
-    return next(size for size in sizes if row_bytes % size == 0 and all(u.data_ptr() % size == 0 for u in tensors))
+    if t.is_cuda:
+        return next(size for size in (16, 4, 2)
+                    if row_bytes % size == 0 and all(u.data_ptr() % size == 0 for u in tensors))
+    return next(size for size in (256, 64, 16, 4, 2) if size <= largest and row_bytes % size == 0
+                and all(u.data_ptr() % min(size, 4) == 0 for u in tensors))
 
 
-_WORD = {64: K.vec16i, 16: wp.vec4i}
+_WORD = {256: K.vec64i, 64: K.vec16i, 16: wp.vec4i}
 
 
 def _words(t: torch.Tensor, size: int) -> wp.array:
@@ -82,16 +91,19 @@ def _words(t: torch.Tensor, size: int) -> wp.array:
     return wp.from_torch(t.view(torch.int32) if size == 4 else t.view(torch.int16))
 
 
-_VECTOR = {(torch.float32, 16): K.vec16f, (torch.float32, 4): wp.vec4f, (torch.float64, 4): wp.vec4d}
+_VECTOR = {(torch.float32, 64): K.vec64f, (torch.float32, 16): K.vec16f, (torch.float32, 4): wp.vec4f,
+           (torch.float64, 4): wp.vec4d}
 
 
-def _lane_count(t: torch.Tensor, *others: torch.Tensor) -> int:
-    """Channels summed per element by the reduce / scatter kernels (16, 4 or 1): the widest
-    vector that divides the channels and the data addresses of every tensor involved."""
-    device = _arrays.device_of(t)
-    for lanes in ((4,) if device.startswith("cuda") else (16, 4)):
-        if (t.dtype, lanes) in _VECTOR and t.shape[-1] % lanes == 0 and all(
-                u.dtype == t.dtype and u.data_ptr() % (lanes * u.element_size()) == 0 for u in (t, *others)):
+def _lane_count(t: torch.Tensor, *others: torch.Tensor, largest: int = 16) -> int:
+    """Channels summed per element by the reduce / scatter kernels (64, 16, 4 or 1, at most
+    `largest`): the widest vector that divides the channels (and, on CUDA, the data addresses)
+    of every tensor involved; on the CPU the vectors are arrays of scalars, loaded unaligned."""
+    cuda = _arrays.device_of(t).startswith("cuda")
+    for lanes in ((4,) if cuda else (64, 16, 4)):
+        align = lanes * t.element_size() if cuda else t.element_size()
+        if lanes <= largest and (t.dtype, lanes) in _VECTOR and t.shape[-1] % lanes == 0 and all(
+                u.dtype == t.dtype and u.data_ptr() % align == 0 for u in (t, *others)):
             return lanes
     return 1
 
@@ -111,24 +123,12 @@ def _split(width: int, device: str) -> tuple[int, int]:
     return 1, max(1, width)
 
 
-def _row_blocks(n: int, device: str) -> tuple[int, int]:
-    """(thread blocks, rows per thread): a row per thread on CUDA, all rows in one on the CPU."""
-    return (max(1, n), 1) if device.startswith("cuda") else (1, max(1, n))
-
-
 def gather_rows(x: torch.Tensor, idx: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
     """x[idx] with a zero row for idx == -1 (Warp kernel), into `out` when given."""
     if out is None:
         out = torch.empty((idx.shape[0], x.shape[1]), dtype=x.dtype, device=x.device)
     if out.numel():
-        size = _word_size(x, out)
-        src, dst = _words(x, size), _words(out, size)
-        device = _arrays.device_of(x)
-        threads, width = _split(dst.shape[1], device)
-        blocks, rows = _row_blocks(dst.shape[0], device)
-        with _arrays.torch_stream(device, x):
-            wp.launch(K.gather_rows_kernel, dim=(blocks, threads), inputs=[src, wp.from_torch(idx), rows, width],
-                      outputs=[dst], device=device)
+        _PairChunks.gather(x, idx, out)(0, idx.shape[0])
     return out
 
 
@@ -137,7 +137,7 @@ def im2col(x: torch.Tensor, nbr: torch.Tensor, row0: int, rows: int) -> torch.Te
     kv = nbr.shape[1]
     out = torch.empty((rows, kv * x.shape[1]), dtype=x.dtype, device=x.device)
     if out.numel():
-        size = _word_size(x, out)
+        size = _word_size(x, out, largest=64)
         src = _words(x, size)
         dst = _words(out.view(rows * kv, x.shape[1]), size)
         dst = dst.reshape((rows, kv * src.shape[1]))
@@ -171,15 +171,54 @@ def reduce_pairs(products: torch.Tensor, pos: torch.Tensor, bias: torch.Tensor |
 def scatter_add(acc: torch.Tensor, idx: torch.Tensor, src: torch.Tensor) -> None:
     """acc[idx[p]] += src[p] in place; idx must be distinct (the pairs of one offset)."""
     if src.numel():
-        device = _arrays.device_of(acc)
-        src = src.contiguous()
-        lanes = _lane_count(acc, src)
-        threads, width = _split(acc.shape[1] // lanes, device)
-        blocks, rows = _row_blocks(src.shape[0], device)
-        with _arrays.torch_stream(device, acc):
-            wp.launch(K.scatter_add_kernel, dim=(blocks, threads),
-                      inputs=[_lanes(src, lanes), wp.from_torch(idx), rows, width],
-                      outputs=[_lanes(acc, lanes)], device=device)
+        _PairChunks.scatter_add(acc, idx, src.contiguous())(0, src.shape[0])
+
+
+class _PairChunks:
+    """A gather or scatter-add kernel over pairs p0 .. p0 + count - 1 of a pair list and rows
+    0 .. count - 1 of a fixed buffer, called as run(p0, count) once per chunk.
+
+    On the CPU the launch is recorded once (wp.launch(record_cmd=True)) and each call only sets
+    p0 and count: a plain wp.launch with its from_torch conversions costs ~40-90 us of host time,
+    which the cache-sized chunks of the offset loop would multiply by thousands. On CUDA each
+    call is an ordinary launch, one row per thread block, on torch's current stream.
+    """
+
+    def __init__(self, kernel, src: wp.array, idx: torch.Tensor, dst: wp.array, width_items: int,
+                 like: torch.Tensor):
+        self.kernel, self.src, self.idx, self.dst = kernel, src, wp.from_torch(idx), dst
+        self.device, self.like = _arrays.device_of(like), like
+        self.threads, self.width = _split(width_items, self.device)
+        self.cmd = None
+        if not self.device.startswith("cuda"):
+            self.cmd = wp.launch(kernel, dim=(1, self.threads), inputs=[src, self.idx, 0, 0, 0, self.width],
+                                 outputs=[dst], device=self.device, record_cmd=True)
+
+    @classmethod
+    def gather(cls, x: torch.Tensor, idx: torch.Tensor, out: torch.Tensor) -> "_PairChunks":
+        """run(p0, count): out[:count] = x[idx[p0:p0 + count]], zero rows where idx is -1."""
+        size = _word_size(x, out)
+        dst = _words(out, size)
+        return cls(K.gather_rows_kernel, _words(x, size), idx, dst, dst.shape[1], x)
+
+    @classmethod
+    def scatter_add(cls, acc: torch.Tensor, idx: torch.Tensor, src: torch.Tensor) -> "_PairChunks":
+        """run(p0, count): acc[idx[p0 + p]] += src[p] for p < count (distinct targets)."""
+        lanes = _lane_count(acc, src, largest=64)
+        return cls(K.scatter_add_kernel, _lanes(src, lanes), idx, _lanes(acc, lanes), acc.shape[1] // lanes, acc)
+
+    def __call__(self, p0: int, count: int) -> None:
+        if count <= 0:
+            return
+        if self.cmd is not None:
+            for i, value in ((2, p0), (3, count), (4, count)):
+                self.cmd.set_param_at_index(i, value)
+            self.cmd.launch()
+            return
+        with _arrays.torch_stream(self.device, self.like):
+            wp.launch(self.kernel, dim=(count, self.threads), inputs=[self.src, self.idx, int(p0), int(count), 1,
+                                                                      self.width],
+                      outputs=[self.dst], device=self.device)
 
 
 def _offset_matmuls(a: torch.Tensor, w: torch.Tensor, offsets: list[int]) -> torch.Tensor:
@@ -246,6 +285,16 @@ def _segments(offsets):
     return [(k, offsets[k], offsets[k + 1]) for k in range(len(offsets) - 1) if offsets[k + 1] > offsets[k]]
 
 
+def _pair_chunk(segments, row_bytes: int, device: torch.device) -> int:
+    """Pairs per chunk of the offset loop: on the CPU enough for about CPU_CHUNK_BYTES of rows,
+    so that a gathered chunk is still in the L2 cache when the matmul reads it and the product
+    when the scatter does; on CUDA a whole offset at once."""
+    rows = max((e - s for _, s, e in segments), default=0)
+    if device.type == "cuda":
+        return max(1, rows)
+    return max(1, min(rows, max(CPU_CHUNK_MIN_ROWS, CPU_CHUNK_BYTES // max(1, row_bytes))))
+
+
 def _forward_offset_loop(x, w3, bias, side):
     cout, kv, cin = w3.shape
     w_fwd = w3.permute(1, 2, 0).contiguous()
@@ -258,13 +307,20 @@ def _forward_offset_loop(x, w3, bias, side):
     if bias is not None:
         acc += bias.detach().to(acc_dtype)
     segments = [seg for seg in _segments(side.offsets) if seg[0] != centre]
-    rows = max((e - s for _, s, e in segments), default=0)
-    # one pair of buffers for all offsets: large fresh allocations cost page faults on the CPU
-    buf_in = torch.empty((rows, cin), dtype=x.dtype, device=x.device)
-    buf_out = torch.empty((rows, cout), dtype=x.dtype, device=x.device)
+    if not segments:
+        return acc.to(x.dtype)
+    chunk = _pair_chunk(segments, max(cin, cout) * x.element_size(), x.device)
+    # one pair of buffers for all offsets and chunks: large fresh allocations cost page faults
+    buf_in = torch.empty((chunk, cin), dtype=x.dtype, device=x.device)
+    buf_out = torch.empty((chunk, cout), dtype=x.dtype, device=x.device)
+    gather = _PairChunks.gather(x, side.gather_in, buf_in)
+    scatter = _PairChunks.scatter_add(acc, side.gather_out, buf_out)
     for k, s, e in segments:
-        a = gather_rows(x, side.gather_in[s:e], buf_in[:e - s])
-        scatter_add(acc, side.gather_out[s:e], torch.mm(a, w_fwd[k], out=buf_out[:e - s]))
+        for p in range(s, e, chunk):
+            m = min(chunk, e - p)
+            gather(p, m)
+            torch.mm(buf_in[:m], w_fwd[k], out=buf_out[:m])
+            scatter(p, m)
     return acc.to(x.dtype)
 
 
@@ -281,16 +337,30 @@ def _backward_offset_loop(x, w3, g, side, need_dx, need_dw):
     if need_dw and centre >= 0:
         torch.mm(x.t(), g, out=dw[centre])
     segments = [seg for seg in _segments(side.offsets) if seg[0] != centre]
-    rows = max((e - s for _, s, e in segments), default=0)
-    buf_g = torch.empty((rows, cout), dtype=x.dtype, device=x.device)
-    buf_x = torch.empty((rows, cin), dtype=x.dtype, device=x.device) if need_dw else None
-    buf_dx = torch.empty((rows, cin), dtype=x.dtype, device=x.device) if need_dx else None
+    if not segments or not (need_dx or need_dw):
+        return (dx_acc.to(x.dtype) if need_dx else None), dw
+    chunk = _pair_chunk(segments, max(cin, cout) * x.element_size(), x.device)
+    buf_g = torch.empty((chunk, cout), dtype=x.dtype, device=x.device)
+    gather_g = _PairChunks.gather(g, side.gather_out, buf_g)
+    if need_dw:
+        buf_x = torch.empty((chunk, cin), dtype=x.dtype, device=x.device)
+        gather_x = _PairChunks.gather(x, side.gather_in, buf_x)
+    if need_dx:
+        buf_dx = torch.empty((chunk, cin), dtype=x.dtype, device=x.device)
+        scatter_dx = _PairChunks.scatter_add(dx_acc, side.gather_in, buf_dx)
     for k, s, e in segments:
-        g_k = gather_rows(g, side.gather_out[s:e], buf_g[:e - s])
-        if need_dw:
-            torch.mm(gather_rows(x, side.gather_in[s:e], buf_x[:e - s]).t(), g_k, out=dw[k])
-        if need_dx:
-            scatter_add(dx_acc, side.gather_in[s:e], torch.mm(g_k, w_bwd[k], out=buf_dx[:e - s]))
+        for p in range(s, e, chunk):
+            m = min(chunk, e - p)
+            gather_g(p, m)
+            if need_dw:  # dW_k sums its chunks in pair order
+                gather_x(p, m)
+                if p == s:
+                    torch.mm(buf_x[:m].t(), buf_g[:m], out=dw[k])
+                else:
+                    dw[k].addmm_(buf_x[:m].t(), buf_g[:m])
+            if need_dx:
+                torch.mm(buf_g[:m], w_bwd[k], out=buf_dx[:m])
+                scatter_dx(p, m)
     return (dx_acc.to(x.dtype) if need_dx else None), dw
 
 
