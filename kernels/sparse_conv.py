@@ -49,7 +49,16 @@ def gather_rows_kernel(
     block, chunk = wp.tid()
     w0 = chunk * width
     w1 = wp.min(w0 + width, dst.shape[1])
-    for p in range(block * rows, wp.min(block * rows + rows, count)):
+    p_end = wp.min(block * rows + rows, count)
+    if w1 - w0 == 1:  # one word per row (always on CUDA): no inner loop, which costs ~2x on short rows
+        for p in range(block * rows, p_end):
+            j = idx[p0 + p]
+            if j >= 0:
+                dst[p, w0] = src[j, w0]
+            else:
+                dst[p, w0] = dst.dtype(0)
+        return
+    for p in range(block * rows, p_end):
         j = idx[p0 + p]
         if j >= 0:
             for w in range(w0, w1):
@@ -115,7 +124,13 @@ def scatter_add_kernel(
     block, chunk = wp.tid()
     c0 = chunk * width
     c1 = wp.min(c0 + width, dst.shape[1])
-    for p in range(block * rows, wp.min(block * rows + rows, count)):
+    p_end = wp.min(block * rows + rows, count)
+    if c1 - c0 == 1:  # one element per row (always on CUDA): no inner loop
+        for p in range(block * rows, p_end):
+            j = idx[p0 + p]
+            dst[j, c0] = dst[j, c0] + dst.dtype(src[p, c0])
+        return
+    for p in range(block * rows, p_end):
         j = idx[p0 + p]
         for c in range(c0, c1):
             dst[j, c] = dst[j, c] + dst.dtype(src[p, c])

@@ -43,9 +43,10 @@ ALGORITHMS = ("gather_mm", "offset_loop", "im2col", "warp_tiles")
 _DEFAULT_ALGO = {"cpu": "offset_loop", "cuda": "gather_mm"}
 # rows of an im2col chunk are capped so one chunk stays near this many bytes
 IM2COL_CHUNK_BYTES = 1 << 27
-# pairs of one offset_loop chunk on the CPU: about this many bytes of rows per buffer (a few
-# fit the L2 cache together), and no fewer rows than the minimum (host cost per chunk)
-CPU_CHUNK_BYTES = 1 << 20
+# output rows of one offset_loop chunk on the CPU: about this many bytes of rows (a chunk's
+# outputs, inputs and buffers fit the L2 cache together), and no fewer rows than the minimum
+# (host cost per piece)
+CPU_CHUNK_BYTES = 1 << 19
 CPU_CHUNK_MIN_ROWS = 256
 
 
@@ -285,14 +286,33 @@ def _segments(offsets):
     return [(k, offsets[k], offsets[k + 1]) for k in range(len(offsets) - 1) if offsets[k + 1] > offsets[k]]
 
 
-def _pair_chunk(segments, row_bytes: int, device: torch.device) -> int:
-    """Pairs per chunk of the offset loop: on the CPU enough for about CPU_CHUNK_BYTES of rows,
-    so that a gathered chunk is still in the L2 cache when the matmul reads it and the product
-    when the scatter does; on CUDA a whole offset at once."""
-    rows = max((e - s for _, s, e in segments), default=0)
-    if device.type == "cuda":
-        return max(1, rows)
-    return max(1, min(rows, max(CPU_CHUNK_MIN_ROWS, CPU_CHUNK_BYTES // max(1, row_bytes))))
+def _pieces(side, centre: int, row_bytes: int, device: torch.device) -> tuple[list[tuple[int, int, int]], int]:
+    """The offset loop's work as (offset, first pair, end pair) pieces in running order, and the
+    most pairs in one piece (the buffer rows).
+
+    On CUDA a piece is a whole offset. On the CPU the map's output rows are cut into chunks of
+    about CPU_CHUNK_BYTES of rows and every offset runs over one chunk before the next chunk
+    starts (each offset's pairs are sorted by output row, so a chunk is a contiguous run of
+    them): the buffers, the output rows the chunk adds into and, for sites in lexicographic
+    order, the input rows it reads stay in the L2 cache, where sweeping whole offsets streamed
+    all of them through memory 26 times. Every output row still receives its offsets in offset
+    order, and the pieces depend only on the map and the row width, so results stay bitwise
+    reproducible.
+    """
+    segments = [seg for seg in _segments(side.offsets) if seg[0] != centre]
+    if device.type == "cuda" or not segments:
+        return segments, max((e - s for _, s, e in segments), default=0)
+    n_out = side.kmap.num_out
+    rows = max(CPU_CHUNK_MIN_ROWS, CPU_CHUNK_BYTES // max(1, row_bytes))
+    cache = side.kmap.__dict__.setdefault("_offset_loop_pieces", {})
+    if (rows, centre) not in cache:
+        pair_out = side.kmap.pairs().pair_out  # output rows, ascending within each offset
+        starts = torch.arange(0, n_out + rows, rows, dtype=torch.int32, device=pair_out.device).clamp_(max=n_out)
+        cuts = torch.stack([torch.searchsorted(pair_out[s:e], starts) + s for _, s, e in segments]).tolist()
+        pieces = [(k, cut[c], cut[c + 1]) for c in range(len(starts) - 1)
+                  for (k, _, _), cut in zip(segments, cuts) if cut[c + 1] > cut[c]]
+        cache[(rows, centre)] = pieces, max(e - s for _, s, e in pieces)
+    return cache[(rows, centre)]
 
 
 def _forward_offset_loop(x, w3, bias, side):
@@ -306,21 +326,18 @@ def _forward_offset_loop(x, w3, bias, side):
         acc = torch.zeros((side.nbr_fwd.shape[0], cout), dtype=acc_dtype, device=x.device)
     if bias is not None:
         acc += bias.detach().to(acc_dtype)
-    segments = [seg for seg in _segments(side.offsets) if seg[0] != centre]
-    if not segments:
+    pieces, rows = _pieces(side, centre, max(cin, cout) * x.element_size(), x.device)
+    if not pieces:
         return acc.to(x.dtype)
-    chunk = _pair_chunk(segments, max(cin, cout) * x.element_size(), x.device)
-    # one pair of buffers for all offsets and chunks: large fresh allocations cost page faults
-    buf_in = torch.empty((chunk, cin), dtype=x.dtype, device=x.device)
-    buf_out = torch.empty((chunk, cout), dtype=x.dtype, device=x.device)
+    # one pair of buffers for all pieces: large fresh allocations cost page faults
+    buf_in = torch.empty((rows, cin), dtype=x.dtype, device=x.device)
+    buf_out = torch.empty((rows, cout), dtype=x.dtype, device=x.device)
     gather = _PairChunks.gather(x, side.gather_in, buf_in)
     scatter = _PairChunks.scatter_add(acc, side.gather_out, buf_out)
-    for k, s, e in segments:
-        for p in range(s, e, chunk):
-            m = min(chunk, e - p)
-            gather(p, m)
-            torch.mm(buf_in[:m], w_fwd[k], out=buf_out[:m])
-            scatter(p, m)
+    for k, s, e in pieces:
+        gather(s, e - s)
+        torch.mm(buf_in[:e - s], w_fwd[k], out=buf_out[:e - s])
+        scatter(s, e - s)
     return acc.to(x.dtype)
 
 
@@ -336,31 +353,31 @@ def _backward_offset_loop(x, w3, g, side, need_dx, need_dw):
             (x.shape[0], cin), dtype=acc_dtype, device=x.device)
     if need_dw and centre >= 0:
         torch.mm(x.t(), g, out=dw[centre])
-    segments = [seg for seg in _segments(side.offsets) if seg[0] != centre]
-    if not segments or not (need_dx or need_dw):
+    pieces, rows = _pieces(side, centre, max(cin, cout) * x.element_size(), x.device)
+    if not pieces or not (need_dx or need_dw):
         return (dx_acc.to(x.dtype) if need_dx else None), dw
-    chunk = _pair_chunk(segments, max(cin, cout) * x.element_size(), x.device)
-    buf_g = torch.empty((chunk, cout), dtype=x.dtype, device=x.device)
+    buf_g = torch.empty((rows, cout), dtype=x.dtype, device=x.device)
     gather_g = _PairChunks.gather(g, side.gather_out, buf_g)
     if need_dw:
-        buf_x = torch.empty((chunk, cin), dtype=x.dtype, device=x.device)
+        buf_x = torch.empty((rows, cin), dtype=x.dtype, device=x.device)
         gather_x = _PairChunks.gather(x, side.gather_in, buf_x)
+        started = [False] * kv
     if need_dx:
-        buf_dx = torch.empty((chunk, cin), dtype=x.dtype, device=x.device)
+        buf_dx = torch.empty((rows, cin), dtype=x.dtype, device=x.device)
         scatter_dx = _PairChunks.scatter_add(dx_acc, side.gather_in, buf_dx)
-    for k, s, e in segments:
-        for p in range(s, e, chunk):
-            m = min(chunk, e - p)
-            gather_g(p, m)
-            if need_dw:  # dW_k sums its chunks in pair order
-                gather_x(p, m)
-                if p == s:
-                    torch.mm(buf_x[:m].t(), buf_g[:m], out=dw[k])
-                else:
-                    dw[k].addmm_(buf_x[:m].t(), buf_g[:m])
-            if need_dx:
-                torch.mm(buf_g[:m], w_bwd[k], out=buf_dx[:m])
-                scatter_dx(p, m)
+    for k, s, e in pieces:
+        m = e - s
+        gather_g(s, m)
+        if need_dw:  # dW_k sums its pieces in running order
+            gather_x(s, m)
+            if started[k]:
+                dw[k].addmm_(buf_x[:m].t(), buf_g[:m])
+            else:
+                torch.mm(buf_x[:m].t(), buf_g[:m], out=dw[k])
+                started[k] = True
+        if need_dx:
+            torch.mm(buf_g[:m], w_bwd[k], out=buf_dx[:m])
+            scatter_dx(s, m)
     return (dx_acc.to(x.dtype) if need_dx else None), dw
 
 
