@@ -146,6 +146,26 @@ def test_unaligned_features(device, algo):
                                sparse_conv(unaligned.clone(), w, b, kmap, algo=algo), atol=1e-5, rtol=1e-5)
 
 
+@pytest.mark.parametrize("strided", [False, True])
+def test_offset_loop_chunks_and_wide_rows(device, strided, monkeypatch):
+    # 16-row chunks: every offset is cut into many pieces (the CPU offset loop runs chunk by chunk);
+    # 64 and 128 float32 channels take the 256-byte gather words and 64-lane scatter vectors
+    from sdt6d_warp.sparse import functional
+    monkeypatch.setattr(functional, "CPU_CHUNK_MIN_ROWS", 16)
+    monkeypatch.setattr(functional, "CPU_CHUNK_BYTES", 16 * 128 * 4)
+    shape = [12, 12, 12]
+    idx = _sites(21, shape=shape, density=0.2)
+    if strided:
+        kmap = build_conv_map(idx.to(device), shape, BATCH, 3, 2, 1)
+        conv = lambda d, w, b: F.conv3d(d, w.permute(0, 4, 1, 2, 3), b, stride=2, padding=1)  # noqa: E731
+    else:
+        kmap = build_subm_map(idx.to(device), shape, BATCH, 3)
+        conv = lambda d, w, b: F.conv3d(d, w.permute(0, 4, 1, 2, 3), b, padding=1)  # noqa: E731
+    assert kmap.pairs().offsets[-1] > 20 * 16  # many chunks
+    _check_against_dense(device, "offset_loop", idx, kmap, conv, cin=64, cout=128, dtype=torch.float32)
+    _check_against_dense(device, "offset_loop", idx, kmap, conv, cin=128, cout=64, dtype=torch.float32)
+
+
 @pytest.mark.parametrize("algo", ALGORITHMS)
 def test_empty_input(device, algo):
     empty = torch.zeros((0, 4), dtype=torch.int32, device=device)

@@ -191,8 +191,8 @@ class _PairChunks:
         self.device, self.like = _arrays.device_of(like), like
         self.threads, self.width = _split(width_items, self.device)
         self.cmd = None
-        if not self.device.startswith("cuda"):
-            self.cmd = wp.launch(kernel, dim=(1, self.threads), inputs=[src, self.idx, 0, 0, 0, self.width],
+        if not self.device.startswith("cuda"):  # one thread block takes every row: rows = 2^31 - 1
+            self.cmd = wp.launch(kernel, dim=(1, self.threads), inputs=[src, self.idx, 0, 0, 2**31 - 1, self.width],
                                  outputs=[dst], device=self.device, record_cmd=True)
 
     @classmethod
@@ -212,8 +212,8 @@ class _PairChunks:
         if count <= 0:
             return
         if self.cmd is not None:
-            for i, value in ((2, p0), (3, count), (4, count)):
-                self.cmd.set_param_at_index(i, value)
+            self.cmd.set_param_at_index(2, p0)
+            self.cmd.set_param_at_index(3, count)
             self.cmd.launch()
             return
         with _arrays.torch_stream(self.device, self.like):
@@ -320,12 +320,17 @@ def _forward_offset_loop(x, w3, bias, side):
     w_fwd = w3.permute(1, 2, 0).contiguous()
     centre = kv // 2 if side.subm else -1
     acc_dtype = _accum_dtype(x.dtype)
-    if centre >= 0:  # the submanifold centre offset is the identity: no gather, no scatter
-        acc = (x @ w_fwd[centre]).to(acc_dtype)
+    # the submanifold centre offset is the identity: no gather, no scatter, the bias added in
+    # the same pass
+    if centre >= 0 and x.dtype == acc_dtype:
+        acc = torch.mm(x, w_fwd[centre]) if bias is None else torch.addmm(bias.detach(), x, w_fwd[centre])
     else:
-        acc = torch.zeros((side.nbr_fwd.shape[0], cout), dtype=acc_dtype, device=x.device)
-    if bias is not None:
-        acc += bias.detach().to(acc_dtype)
+        if centre >= 0:
+            acc = (x @ w_fwd[centre]).to(acc_dtype)
+        else:
+            acc = torch.zeros((side.nbr_fwd.shape[0], cout), dtype=acc_dtype, device=x.device)
+        if bias is not None:
+            acc += bias.detach().to(acc_dtype)
     pieces, rows = _pieces(side, centre, max(cin, cout) * x.element_size(), x.device)
     if not pieces:
         return acc.to(x.dtype)
