@@ -12,8 +12,10 @@ Algorithms (same results up to float rounding order; pick with `algo=` or set_de
                matmul per offset over exactly that offset's pairs, one Warp reduction per site
                (few launches, large buffers: the CUDA default).
   offset_loop  spconv's "Native" dataflow: per offset, gather its pairs, matmul, scatter-add into
-               the outputs (distinct within an offset, so no atomics); buffers of one offset
-               stay in cache (the CPU default).
+               the outputs (distinct within an offset, so no atomics). On the CPU (its default)
+               the output rows are cut into chunks of about CPU_CHUNK_BYTES and all offsets run
+               over one chunk before the next, through buffers of one piece, so that rows stay
+               in the L2 cache; Warp launches are recorded once and replayed per piece.
   im2col       output-major: Warp builds [rows, K*Cin] (zeros where an offset is empty) in
                chunks, one torch matmul per chunk against W reshaped; no reduction step, but it
                multiplies the empty offsets too.
@@ -212,8 +214,9 @@ class _PairChunks:
         if count <= 0:
             return
         if self.cmd is not None:
-            self.cmd.set_param_at_index(2, p0)
-            self.cmd.set_param_at_index(3, count)
+            # plain ints into the recorded int32 params: no Warp type conversion per chunk
+            self.cmd.set_param_at_index_from_ctype(2, p0)
+            self.cmd.set_param_at_index_from_ctype(3, count)
             self.cmd.launch()
             return
         with _arrays.torch_stream(self.device, self.like):
@@ -339,9 +342,10 @@ def _forward_offset_loop(x, w3, bias, side):
     buf_out = torch.empty((rows, cout), dtype=x.dtype, device=x.device)
     gather = _PairChunks.gather(x, side.gather_in, buf_in)
     scatter = _PairChunks.scatter_add(acc, side.gather_out, buf_out)
+    w_k = w_fwd.unbind(0)  # views made once: indexing costs about a microsecond per piece
     for k, s, e in pieces:
         gather(s, e - s)
-        torch.mm(buf_in[:e - s], w_fwd[k], out=buf_out[:e - s])
+        torch.mm(buf_in[:e - s], w_k[k], out=buf_out[:e - s])
         scatter(s, e - s)
     return acc.to(x.dtype)
 
@@ -370,18 +374,21 @@ def _backward_offset_loop(x, w3, g, side, need_dx, need_dw):
     if need_dx:
         buf_dx = torch.empty((rows, cin), dtype=x.dtype, device=x.device)
         scatter_dx = _PairChunks.scatter_add(dx_acc, side.gather_in, buf_dx)
+    w_k = w_bwd.unbind(0)
+    dw_k = dw.unbind(0) if need_dw else None
     for k, s, e in pieces:
         m = e - s
         gather_g(s, m)
+        g_rows = buf_g[:m]
         if need_dw:  # dW_k sums its pieces in running order
             gather_x(s, m)
             if started[k]:
-                dw[k].addmm_(buf_x[:m].t(), buf_g[:m])
+                dw_k[k].addmm_(buf_x[:m].t(), g_rows)
             else:
-                torch.mm(buf_x[:m].t(), buf_g[:m], out=dw[k])
+                torch.mm(buf_x[:m].t(), g_rows, out=dw_k[k])
                 started[k] = True
         if need_dx:
-            torch.mm(buf_g[:m], w_bwd[k], out=buf_dx[:m])
+            torch.mm(g_rows, w_k[k], out=buf_dx[:m])
             scatter_dx(s, m)
     return (dx_acc.to(x.dtype) if need_dx else None), dw
 
