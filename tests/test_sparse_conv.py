@@ -132,7 +132,8 @@ def test_empty_offsets_and_single_voxel(device, algo):
 
 @pytest.mark.parametrize("algo", ALGORITHMS)
 def test_unaligned_features(device, algo):
-    # a view starting 4 bytes into its storage cannot take the 16- or 64-byte word paths
+    # a view starting 4 bytes into its storage: CUDA must fall back from its aligned word paths,
+    # the CPU takes its wide words on any element-aligned address
     idx = _sites(14).to(device)
     kmap = build_subm_map(idx, SHAPE, BATCH, 3)
     g = torch.Generator().manual_seed(5)
