@@ -156,9 +156,10 @@ def from_warp(a: wp.array, kind: str) -> Any:
 
 
 @contextlib.contextmanager
-def torch_stream(device: str, *inputs: Any):
-    """Run Warp launches on torch's current CUDA stream when any input is a CUDA tensor."""
-    if device.startswith("cuda") and any(is_torch(x) for x in inputs if x is not None):
+def stream_scope(device: str, on_torch_stream: bool):
+    """Warp launches on `device`: on torch's current CUDA stream when `on_torch_stream`, else on
+    Warp's own stream of that device."""
+    if on_torch_stream and device.startswith("cuda"):
         torch = _torch()
         stream = wp.stream_from_torch(torch.cuda.current_stream(torch.device(device)))
         with wp.ScopedStream(stream, sync_enter=False):
@@ -166,3 +167,8 @@ def torch_stream(device: str, *inputs: Any):
     else:
         with wp.ScopedDevice(device):
             yield
+
+
+def torch_stream(device: str, *inputs: Any):
+    """Run Warp launches on torch's current CUDA stream when any input is a CUDA tensor."""
+    return stream_scope(device, any(is_torch(x) for x in inputs if x is not None))

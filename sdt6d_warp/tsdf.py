@@ -50,7 +50,6 @@ integration launch; all buffers are kept and reused across calls.
 """
 from __future__ import annotations
 
-import contextlib
 import math
 import sys
 from typing import Any
@@ -357,17 +356,9 @@ def _first_array(x: Any) -> Any:
     return x[0] if isinstance(x, (list, tuple)) and len(x) else x
 
 
-@contextlib.contextmanager
 def _stream_for(device: str, kind: str):
     """Warp's stream of `device`, or torch's current stream when results go to CUDA torch."""
-    if kind == "torch" and device.startswith("cuda"):
-        torch = sys.modules["torch"]
-        stream = wp.stream_from_torch(torch.cuda.current_stream(torch.device(device)))
-        with wp.ScopedStream(stream, sync_enter=False):
-            yield
-    else:
-        with wp.ScopedDevice(device):
-            yield
+    return _arrays.stream_scope(device, kind == "torch")
 
 
 def _scan_total(counts: wp.array, offsets: wp.array) -> int:
