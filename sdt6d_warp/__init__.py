@@ -4,6 +4,7 @@ Modules, each importable on its own and without a GPU:
   tsdf      multi-view depth fusion into a block-hashed sparse TSDF (numpy + Warp, no torch)
   hashmap   the voxel hash table every sparse structure stands on
   sparse    SparseTensor, kernel maps and sparse convolution as torch autograd functions
+  nearest   the grouped nearest-neighbour index behind nearest_surface and the ICP
   cluster   DBSCAN on votes;  icp  batched ICP refinement
   data      BOP-format loading and the synthetic multi-view bin-scene generator
   metrics   BOP pose-detection metrics and the ADD(-S) family
