@@ -15,6 +15,7 @@ import sys
 COMMANDS = {
     "demo": ("sdt6d_warp.demo", "render a multi-view bin scene, fuse it into a sparse TSDF, write PLY + PNG"),
     "synth": ("sdt6d_warp.data.synth_cli", "generate a synthetic multi-view bin-picking dataset (BOP layout)"),
+    "eval-bop": ("sdt6d_warp.metrics.eval_cli", "score BOP-format pose estimates (BOP24 AP: MSSD, MSPD, MSSD mm)"),
 }
 
 

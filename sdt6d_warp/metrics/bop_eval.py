@@ -1,0 +1,131 @@
+"""Scoring BOP-format pose estimates against a BOP dataset: the bridge from `data.bop.BopDataset`
+to `bop_ap.evaluate_bop24`.
+
+  eval_models(dataset, obj_ids)   {obj_id: EvalModel} from models_eval/ (else models/) and the
+                                  models_info.json beside the points used, as the toolkit does
+  image_gts(dataset)              {(scene_id, im_id): ImageGT} of the reference camera of every
+                                  image group, in the dataset's order (the toolkit's target order)
+  bop24_inputs(dataset)           both of the above, for the objects in the ground truth
+  evaluate_results_csv(root, csv) read a BOP CSV and return evaluate_bop24's scores dict
+
+Estimates are scored in the reference camera of each group (BopDataset.reference_sensor, by
+default the first sensor in sorted order, e.g. IPD's photoneo), so `im_id` in the CSV is the
+reference sensor's image id, and R, t are model -> reference camera (BOP cam_R_m2c / cam_t_m2c).
+
+Units: the loader returns metres and the CSV reader converts the files' millimetres to metres
+(results_io.convert_length); models_info lengths are scaled with data.sample.mm_to_m. Everything
+passed to evaluate_bop24 is in metres, with mm_per_unit from the same conversion helpers.
+"""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Iterable, Optional, Sequence
+
+from ..data.bop import BopDataset, BopFormatError, load_json
+from ..data.sample import mm_to_m
+from .bop_ap import EvalModel, GTInstance, ImageGT, evaluate_bop24
+from .results_io import convert_length, read_bop_results
+
+__all__ = ["eval_models_info", "eval_models", "image_gts", "bop24_inputs", "evaluate_results_csv"]
+
+# the factors evaluate_bop24 needs, taken from the one conversion at the BOP boundary
+_M_PER_MM = float(mm_to_m(1.0))
+_MM_PER_M = convert_length(1.0, "m", "mm")
+
+
+def eval_models_info(dataset: BopDataset) -> tuple[dict, Path]:
+    """({obj_id: models_info entry (mm)}, its path): models_eval/models_info.json when the dataset
+    has models_eval/, else models/models_info.json (the points and the diameter must agree)."""
+    path = dataset.root / "models_eval" / "models_info.json"
+    if (dataset.root / "models_eval").is_dir():
+        raw = load_json(path)
+        if not isinstance(raw, dict):
+            raise BopFormatError(f"{path}: expected an object keyed by obj_id")
+        return {int(k): v for k, v in raw.items()}, path
+    return dataset.models_info, dataset.root / "models" / "models_info.json"
+
+
+def eval_models(dataset: BopDataset, obj_ids: Iterable[int], max_sym_disc_step: float = 0.01) -> dict:
+    """{obj_id: EvalModel} in metres: the vertices of models_eval/ (models/ when absent) with the
+    diameter and symmetries of the models_info.json beside them."""
+    info, info_path = eval_models_info(dataset)
+    models = {}
+    for obj_id in sorted({int(o) for o in obj_ids}):
+        if obj_id not in info:
+            raise BopFormatError(f"{info_path}: no entry for obj_id {obj_id}")
+        pts_m, _faces = dataset.model(obj_id, eval_model=True)
+        try:
+            models[obj_id] = EvalModel.from_model_info(pts_m, info[obj_id], scale=_M_PER_MM,
+                                                       max_sym_disc_step=max_sym_disc_step)
+        except ValueError as e:
+            raise BopFormatError(f"{info_path}: obj_id {obj_id}: {e}") from None
+    return models
+
+
+def image_gts(dataset: BopDataset) -> dict:
+    """{(scene_id, im_id): ImageGT} of each group's reference view, in the dataset's order.
+
+    Instances keep the reference view's scene_gt order with its visib_fract; K and the image
+    width are the reference camera's. A reference image shared by two groups is listed once.
+    """
+    out: dict = {}
+    for n in range(len(dataset)):
+        sample = dataset[n]
+        ref = sample.reference_view
+        key = (int(sample.scene_id), int(sample.image_ids[ref]))
+        if key in out:
+            continue
+        poses = sample.poses_m2c(ref)
+        instances = []
+        for i in range(sample.num_objects):
+            visib = float(sample.visib_fract[i, ref])
+            if visib != visib:  # NaN: the dataset has no scene_gt_info for this image
+                raise BopFormatError(f"{dataset.split_dir / f'{key[0]:06d}'}: no visib_fract for GT {i} of image {key[1]} "
+                                     f"(sensor {sample.sensors[ref]!r}); scene_gt_info is needed to score")
+            instances.append(GTInstance(int(sample.obj_ids[i]), poses[i, :3, :3], poses[i, :3, 3], visib))
+        width = sample.image_sizes[ref][0]
+        out[key] = ImageGT(instances, sample.Ks[ref], width, extra={"sensor": sample.sensors[ref]})
+    return out
+
+
+def bop24_inputs(dataset: BopDataset, max_sym_disc_step: float = 0.01) -> tuple[dict, dict]:
+    """(models, gt) for evaluate_bop24: EvalModels of every object in the ground truth, ImageGTs."""
+    gt = image_gts(dataset)
+    obj_ids = {g.obj_id for image in gt.values() for g in image.instances}
+    return eval_models(dataset, obj_ids, max_sym_disc_step), gt
+
+
+def open_for_scoring(dataset_root, split: str = "test", sensor: Optional[str] = None,
+                     scene_ids: Optional[Sequence[int]] = None) -> BopDataset:
+    """A BopDataset that reads only the reference sensor's files (depth for the image width, no
+    masks). `sensor` None: the loader's default reference, the first sensor in sorted order,
+    which must then be the same in every scene."""
+    if sensor is None:
+        probe = BopDataset(dataset_root, split=split, load_masks=False, scene_ids=scene_ids)
+        firsts = {sid: probe.scene_sensors(sid)[0] for sid in probe.scene_dirs}
+        if len(set(firsts.values())) != 1:
+            raise BopFormatError(f"{probe.split_dir}: scenes have different first sensors {sorted(set(firsts.values()))}; "
+                                 f"name the reference sensor")
+        sensor = next(iter(firsts.values()))
+    return BopDataset(dataset_root, split=split, sensors=[sensor], reference_sensor=sensor, load_masks=False,
+                      scene_ids=scene_ids)
+
+
+def evaluate_results_csv(dataset_root: str | os.PathLike, results_csv: str | os.PathLike, split: str = "test",
+                         sensor: Optional[str] = None, exclude_obj_ids: Iterable[int] = (),
+                         scene_ids: Optional[Sequence[int]] = None, device=None, **evaluate_kwargs) -> dict:
+    """BOP24 scores (evaluate_bop24's dict) of a BOP CSV of estimates in the reference camera.
+
+    sensor: the reference sensor scored (default the first in sorted order); exclude_obj_ids:
+    objects reported but left out of the means (18 for IPD in the SDT-6D paper); further keyword
+    arguments go to evaluate_bop24. The dict also names the dataset, split, sensor and results.
+    """
+    estimates = read_bop_results(results_csv, unit="m")
+    dataset = open_for_scoring(dataset_root, split, sensor, scene_ids)
+    models, gt = bop24_inputs(dataset)
+    scores = evaluate_bop24(estimates, gt, models, mm_per_unit=_MM_PER_M, exclude_obj_ids=exclude_obj_ids,
+                            device=device, **evaluate_kwargs)
+    scores.update({"dataset": str(dataset_root), "split": split, "sensor": dataset.reference_sensor,
+                   "results": str(results_csv), "num_images": len(gt)})
+    return scores
