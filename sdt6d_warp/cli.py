@@ -2,6 +2,7 @@
 
   sdt6d demo   render a small multi-view bin scene, fuse it into a sparse TSDF, write PLY + PNG
   sdt6d synth  generate a synthetic multi-view bin-picking dataset in BOP layout
+  sdt6d eval-bop  score BOP-format pose estimates (BOP24 AP) against a BOP dataset
 
 Sub-command modules are imported only when chosen, so `sdt6d --help` stays fast.
 """
