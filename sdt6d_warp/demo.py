@@ -15,13 +15,13 @@ World frame: metres, z up, the bin's floor at z = 0 centred on the origin.
 from __future__ import annotations
 
 import argparse
-import os
-import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+
+from ._io import atomic_write_bytes
 
 BIN_SIZE = (0.40, 0.30, 0.12)  # inner length x, width y, wall height z (metres)
 WALL = 0.02  # thicker than the truncation band, so the walls' two faces do not blur into one
@@ -143,20 +143,7 @@ def write_ply(path: Path, points: np.ndarray, normals: np.ndarray) -> None:
         "property float nx\nproperty float ny\nproperty float nz\nend_header\n"
     ).encode("ascii")
     body = np.concatenate([points, normals], axis=1).astype("<f4").tobytes()
-    _write_atomic(path, header + body)
-
-
-def _write_atomic(path: Path, data: bytes) -> None:
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_bytes(path, header + body)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -340,4 +327,4 @@ def _save_png(image, path: Path) -> None:
 
     buf = io.BytesIO()
     image.save(buf, format="PNG")
-    _write_atomic(path, buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue())

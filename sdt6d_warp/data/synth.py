@@ -20,8 +20,7 @@ from __future__ import annotations
 
 import json
 import math
-import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Optional, Sequence
 
@@ -29,6 +28,7 @@ import numpy as np
 import warp as wp
 
 from .._arrays import init_warp, normalize_device
+from .._io import atomic_write_bytes
 from ..kernels import synth_scene as _k
 from .parts import PartLibrary
 from .pile import BinSpec, Pile, PileBuilder
@@ -202,16 +202,8 @@ class SceneGenerator:
 
 # --- BOP writer -------------------------------------------------------------------------------
 
-def _atomic_write_bytes(path: Path, data: bytes):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        f.write(data)
-    os.replace(tmp, path)
-
-
 def write_json(path: Path, obj):
-    _atomic_write_bytes(Path(path), json.dumps(obj, indent=1).encode())
+    atomic_write_bytes(path, json.dumps(obj, indent=1).encode(), make_parents=True)
 
 
 def write_png(path: Path, image: np.ndarray):
@@ -227,7 +219,7 @@ def write_png(path: Path, image: np.ndarray):
         raise ValueError(f"write_png supports uint8 and uint16 images, got {image.dtype} for {path}")
     buf = io.BytesIO()
     pil.save(buf, format="PNG")
-    _atomic_write_bytes(Path(path), buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue(), make_parents=True)
 
 
 def write_ply_mm(path: Path, vertices_m: np.ndarray, faces: np.ndarray):
@@ -240,7 +232,7 @@ def write_ply_mm(path: Path, vertices_m: np.ndarray, faces: np.ndarray):
               f"property float z\nelement face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n").encode()
     rows = np.empty(len(f), dtype=[("n", "u1"), ("idx", "<i4", (3,))])
     rows["n"], rows["idx"] = 3, f
-    _atomic_write_bytes(Path(path), header + v.tobytes() + rows.tobytes())
+    atomic_write_bytes(path, header + v.tobytes() + rows.tobytes(), make_parents=True)
 
 
 def write_models(root: Path, library: PartLibrary):
@@ -371,4 +363,4 @@ def write_png_rgb(path: Path, rgb: np.ndarray):
 
     buf = io.BytesIO()
     Image.fromarray(np.ascontiguousarray(rgb, dtype=np.uint8)).save(buf, format="PNG")
-    _atomic_write_bytes(Path(path), buf.getvalue())
+    atomic_write_bytes(path, buf.getvalue(), make_parents=True)
