@@ -303,6 +303,8 @@ def run(args: argparse.Namespace) -> int:
     total = sum(dt for _, dt in timings)
     print(f"  {'total':<28s} {1000 * total:9.1f} ms")
     print(f"wrote {out / 'fused.ply'} and {out / 'demo.png'}")
+    print("(a first run's times include Warp's one-time kernel compilation; later runs load the "
+          "kernels from its cache, $WARP_CACHE_PATH)")
     return 0
 
 
