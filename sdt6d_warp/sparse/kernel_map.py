@@ -140,17 +140,20 @@ def _wp(t: torch.Tensor, dtype=None) -> wp.array:
 
 
 def _site_table(indices: torch.Tensor, spatial_shape, batch_size: int, device: str):
-    """Hash table of the input sites (value = row); raises on duplicates or sites off the grid."""
+    """Hash table of the input sites (value = row) and whether the rows come in strictly ascending
+    (batch, x, y, z) order; raises on duplicates or sites off the grid. The table gets four slots
+    per site (load 1/4, not the hash table's default 1/2): nearly every lookup then ends at its
+    first probe, which on scans of 10^5 sites saves more than the larger table costs."""
     n = indices.shape[0]
-    capacity = slots_for(n)
+    capacity = slots_for(2 * n)
     keys = torch.full((capacity,), -1, dtype=torch.int64, device=indices.device)
     values = torch.full((capacity,), -1, dtype=torch.int32, device=indices.device)
-    status = torch.zeros(3, dtype=torch.int32, device=indices.device)
+    status = torch.zeros(4, dtype=torch.int32, device=indices.device)
     wk, wv = _wp(keys, wp.uint64), _wp(values)
     if n:
         wp.launch(K.insert_sites_kernel, dim=n, inputs=[_wp(indices), int(batch_size), wp.vec3i(*spatial_shape)],
                   outputs=[wk, wv, _wp(status)], device=device)
-    entries, failed, off_grid = status.tolist()
+    entries, failed, off_grid, descents = status.tolist()
     if off_grid:
         raise ValueError(f"indices: {off_grid} sites outside batch 0..{batch_size - 1} x spatial_shape "
                          f"{list(spatial_shape)}")
@@ -158,7 +161,7 @@ def _site_table(indices: torch.Tensor, spatial_shape, batch_size: int, device: s
         raise HashTableFullError(f"site table overflow with {n} sites")
     if entries != n:
         raise ValueError(f"indices: {n - entries} duplicate sites; every (batch, x, y, z) must occur once")
-    return wk, wv
+    return wk, wv, descents == 0
 
 
 def build_subm_map(indices: torch.Tensor, spatial_shape, batch_size: int, kernel_size, dilation=1) -> KernelMap:
@@ -177,8 +180,13 @@ def build_subm_map(indices: torch.Tensor, spatial_shape, batch_size: int, kernel
     nbr_in = torch.full((n, kv), -1, dtype=torch.int32, device=indices.device)
     per, chunks = offsets_per_thread(device, kv // 2)
     with _arrays.torch_stream(device, indices):
-        table_keys, table_values = _site_table(indices, spatial_shape, batch_size, device)
-        if n:
+        table_keys, table_values, ascending = _site_table(indices, spatial_shape, batch_size, device)
+        # ascending sites (voxelizer and strided-conv outputs) find most z neighbours beside a hit
+        if n and ascending and ks[2] == 3 and dil[2] == 1:
+            wp.launch(K.subm_neighbors_sorted_kernel, dim=n,
+                      inputs=[_wp(indices), wp.vec3i(*ks), wp.vec3i(*dil), table_keys, table_values],
+                      outputs=[_wp(nbr_out), _wp(nbr_in)], device=device)
+        elif n:
             wp.launch(K.subm_neighbors_kernel, dim=(n, chunks),
                       inputs=[_wp(indices), wp.vec3i(*ks), wp.vec3i(*dil), per, table_keys, table_values],
                       outputs=[_wp(nbr_out), _wp(nbr_in)], device=device)
@@ -205,7 +213,7 @@ def build_conv_map(indices: torch.Tensor, spatial_shape, batch_size: int, kernel
     vks, vst, vpad, vdil = wp.vec3i(*ks), wp.vec3i(*st), wp.vec3i(*pad), wp.vec3i(*dil)
     per, chunks = offsets_per_thread(device, kv)
     with _arrays.torch_stream(device, indices):
-        table_keys, table_values = _site_table(indices, spatial_shape, batch_size, device)
+        table_keys, table_values, _ = _site_table(indices, spatial_shape, batch_size, device)
         bound = max(1, min(n * _outputs_per_input(ks, st, dil), int(batch_size) * math.prod(out_shape)))
         capacity = slots_for(bound)
         out_keys = torch.full((capacity,), -1, dtype=torch.int64, device=dev)
@@ -237,13 +245,21 @@ def build_conv_map(indices: torch.Tensor, spatial_shape, batch_size: int, kernel
                      nbr_out, nbr_in)
 
 
+def pair_rows_per_block(device: str) -> int:
+    """Output rows one thread of the pair-list build walks: a cache-sized run on the CPU, a few
+    on CUDA (enough to shrink the scan, few enough to keep every SM busy)."""
+    return 32 if device.startswith("cuda") else 256
+
+
 def build_pairs(nbr_out: torch.Tensor, num_in: int, positions: bool = True) -> PairList:
-    """Compact a neighbour table into per-offset pair lists (flags -> scan -> fill)."""
+    """Compact a neighbour table into per-offset pair lists (block counts -> scan -> fill)."""
     device = _arrays.device_of(nbr_out)
     n_out, kv = nbr_out.shape
     dev = nbr_out.device
-    flags = torch.empty(n_out * kv, dtype=torch.int32, device=dev)
-    scan = torch.empty_like(flags)
+    rows = pair_rows_per_block(device)
+    blocks = -(-n_out // rows)
+    counts = torch.empty(blocks * kv, dtype=torch.int32, device=dev)
+    scan = torch.empty_like(counts)
     if positions:
         pos_out = torch.empty((n_out, kv), dtype=torch.int32, device=dev)
         pos_in = torch.full((num_in, kv), -1, dtype=torch.int32, device=dev)
@@ -252,18 +268,20 @@ def build_pairs(nbr_out: torch.Tensor, num_in: int, positions: bool = True) -> P
     per, chunks = offsets_per_thread(device, kv)
     with _arrays.torch_stream(device, nbr_out):
         if n_out:
-            wp.launch(K.pair_flags_kernel, dim=(n_out, chunks), inputs=[_wp(nbr_out), per], outputs=[_wp(flags)],
+            wnbr, wcounts, wscan = _wp(nbr_out), _wp(counts), _wp(scan)
+            wp.launch(K.pair_block_count_kernel, dim=(blocks, chunks), inputs=[wnbr, rows, per], outputs=[wcounts],
                       device=device)
-            wp.utils.array_scan(_wp(flags), _wp(scan), inclusive=True)
-            ends = scan.view(kv, n_out)[:, -1].tolist()  # one host read: the segment ends
+            wp.utils.array_scan(wcounts, wscan, inclusive=True)
+            ends = scan.view(kv, blocks)[:, -1].tolist()  # one host read: the segment ends
         else:
             ends = [0] * kv
         total = ends[-1]
         pair_in = torch.empty(total, dtype=torch.int32, device=dev)
         pair_out = torch.empty(total, dtype=torch.int32, device=dev)
         if n_out:
-            wp.launch(K.pair_fill_kernel, dim=(n_out, chunks), inputs=[_wp(nbr_out), _wp(scan), per, int(positions)],
-                      outputs=[_wp(pair_in), _wp(pair_out), _wp(pos_out), _wp(pos_in)], device=device)
+            wp.launch(K.pair_block_fill_kernel, dim=(blocks, chunks), inputs=[wnbr, wcounts, wscan, rows, per,
+                      int(positions)], outputs=[_wp(pair_in), _wp(pair_out), _wp(pos_out), _wp(pos_in)],
+                      device=device)
     offsets = [0] + [int(e) for e in ends]
     if not positions:
         return PairList(pair_in, pair_out, offsets)
