@@ -9,6 +9,7 @@ import sys
 
 import numpy as np
 import pytest
+from sklearn.neighbors import NearestNeighbors
 
 from sdt6d_warp.hashmap import HashTableFullError
 from sdt6d_warp.tsdf import SparseTSDF, backproject, fuse_point_cloud
@@ -584,6 +585,10 @@ def test_torch_in_torch_out(scene, device):
 
 
 def test_cpu_cuda_parity(scene, cuda_device):
+    """The CPU and CUDA builds may round differently (CUDA contracts a*b+c into one FMA), so a
+    back-projected point or a voxel's projection that lands within an ulp of a block or pixel
+    boundary may go the other way. Such cases must stay rare and isolated: at most 0.1% of
+    the blocks, voxels and extracted points differ, and everything else agrees to 1e-5."""
     Ks, Ts, depths = scene
     out = {}
     for dev in ("cpu", cuda_device):
@@ -591,17 +596,23 @@ def test_cpu_cuda_parity(scene, cuda_device):
             vol = SparseTSDF(VOXEL, max_blocks=8000, device=dev, activation=activation)
             vol.integrate_views(depths, Ks, Ts, depth_scale=1.0)
             c, f, w = voxel_table(vol)
-            o = np.lexsort(c.T)
             pts = as_np(vol.extract_point_cloud(kind="numpy")[0])
-            out[dev, activation] = (block_set(vol), c[o], f[o], w[o], pts[np.lexsort(pts.T)])
+            out[dev, activation] = (block_set(vol), c, f, w, pts)
     for activation in ("surface", "band"):
-        a, b = out["cpu", activation], out[cuda_device, activation]
-        assert a[0] == b[0]
-        np.testing.assert_array_equal(a[1], b[1])
-        np.testing.assert_array_equal(a[3], b[3])
-        np.testing.assert_allclose(a[2], b[2], atol=1e-5)
-        assert len(a[4]) == len(b[4])
-        np.testing.assert_allclose(a[4], b[4], atol=1e-5)
+        (ba, ca, fa, wa, pa), (bb, cb, fb, wb, pb) = out["cpu", activation], out[cuda_device, activation]
+        assert len(ba ^ bb) <= max(1, 1e-3 * len(ba)), f"{activation}: {len(ba ^ bb)} of {len(ba)} blocks differ"
+        # voxels present in both, matched by coordinate
+        ka = {tuple(v): i for i, v in enumerate(ca.tolist())}
+        pairs = np.array([(ka[tuple(v)], j) for j, v in enumerate(cb.tolist()) if tuple(v) in ka])
+        assert len(pairs) >= (1 - 1e-3) * max(len(ca), len(cb))
+        df = np.abs(fa[pairs[:, 0]] - fb[pairs[:, 1]])
+        dw = np.abs(wa[pairs[:, 0]] - wb[pairs[:, 1]])
+        bad = (df > 1e-5) | (dw > 1e-5)
+        assert bad.sum() <= max(1, 1e-3 * len(pairs)), f"{activation}: {bad.sum()} of {len(pairs)} voxels differ"
+        assert abs(len(pa) - len(pb)) <= max(1, 1e-3 * len(pa))
+        # every extracted point has a twin on the other device, except the rare boundary cases
+        d = NearestNeighbors(n_neighbors=1).fit(pb).kneighbors(pa)[0][:, 0]
+        assert (d > 1e-5).sum() <= max(1, 1e-3 * len(pa)), f"{activation}: {(d > 1e-5).sum()} points without a twin"
 
 
 # ---------------------------------------------------------------------------------------------
