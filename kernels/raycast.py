@@ -1,6 +1,6 @@
 """Ray casting of pinhole depth images against one triangle mesh (wp.Mesh), all views in one launch.
 
-Views of different sizes share one flat pixel buffer: view c owns pixels
+Views of different sizes share one flat pixel buffer (kernels/pixel_views.py): view c owns pixels
 [pixel_offsets[c], pixel_offsets[c + 1]), row-major inside the view, so a single launch covers
 every pixel of every camera. Pixel centres sit at integer image coordinates (OpenCV / BOP): the
 ray of pixel (u, v) is K^-1 (u, v, 1) in camera axes (x right, y down, z forward).
@@ -11,21 +11,9 @@ normal (0 for background), which the sensor model uses for grazing-angle dropout
 """
 import warp as wp
 
+from .pixel_views import view_of_pixel
+
 wp.set_module_options({"enable_backward": False})
-
-
-@wp.func
-def view_of_pixel(pixel_offsets: wp.array[wp.int32], num_views: int, pixel: int) -> int:
-    # largest c with pixel_offsets[c] <= pixel (binary search; offsets are non-decreasing)
-    lo = int(0)
-    hi = num_views - 1
-    while lo < hi:
-        mid = (lo + hi + 1) // 2
-        if pixel_offsets[mid] <= pixel:
-            lo = mid
-        else:
-            hi = mid - 1
-    return lo
 
 
 @wp.kernel

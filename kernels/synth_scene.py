@@ -11,7 +11,7 @@ so the counts are deterministic on every device.
 """
 import warp as wp
 
-from .raycast import view_of_pixel
+from .pixel_views import view_of_pixel
 
 wp.set_module_options({"enable_backward": False})
 

@@ -16,7 +16,7 @@ Random numbers come from wp.rand_init(seed, pixel), so the output is determinist
 """
 import warp as wp
 
-from .raycast import view_of_pixel
+from .pixel_views import view_of_pixel
 
 wp.set_module_options({"enable_backward": False})
 

@@ -22,6 +22,7 @@ from typing import Any
 import warp as wp
 
 from .hashmap import EMPTY_KEY, coords_in_range, hash_find, hash_insert, pack_key, unpack_key
+from .pixel_views import view_of_pixel
 
 wp.set_module_options({"enable_backward": False})
 
@@ -69,20 +70,6 @@ def pack_depth_masked(
 for _dtype in (wp.uint16, wp.int32, wp.float32, wp.float64):
     wp.overload(pack_depth, {"src": wp.array(dtype=_dtype)})
     wp.overload(pack_depth_masked, {"src": wp.array(dtype=_dtype)})
-
-
-@wp.func
-def view_of(offsets: wp.array(dtype=wp.int32), num_views: int, index: int) -> int:
-    """Largest c with offsets[c] <= index (offsets non-decreasing, num_views + 1 entries)."""
-    lo = int(0)
-    hi = num_views - 1
-    while lo < hi:
-        mid = (lo + hi + 1) / 2
-        if offsets[mid] <= index:
-            lo = mid
-        else:
-            hi = mid - 1
-    return lo
 
 
 @wp.func
@@ -213,7 +200,7 @@ def activate_blocks(
     block the pixel's ray crosses between depths d - trunc and d + trunc (a 3D DDA, so no block
     the segment clips is missed; Open3D samples the segment instead)."""
     thread = wp.tid()
-    c = view_of(run_offsets, num_views, thread)
+    c = view_of_pixel(run_offsets, num_views, thread)
     w = widths[c]
     cols = (w + pixel_stride - 1) / pixel_stride
     runs_per_row = (cols + RUN - 1) / RUN

@@ -9,7 +9,7 @@ order of the additions).
 import warp as wp
 
 from .hashmap import EMPTY_KEY, coords_in_range, pack_key
-from .tsdf import view_of
+from .pixel_views import view_of_pixel
 
 wp.set_module_options({"enable_backward": False})
 
@@ -39,7 +39,7 @@ def fill_points(
     d = depth[i]
     if d <= 0.0:
         return
-    c = view_of(pixel_offsets, num_views, i)
+    c = view_of_pixel(pixel_offsets, num_views, i)
     local = i - pixel_offsets[c]
     w = widths[c]
     u = float(local % w)
