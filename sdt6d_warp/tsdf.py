@@ -236,7 +236,6 @@ class _ViewBatch:
         self.num_pixels = total
         self.num_runs = int(run_offsets[-1])
         self.shapes = shapes
-        self.host_pixel_offsets = pixel_offsets
 
         if masks is not None:
             mask_shapes = _image_shapes(masks)
