@@ -2,7 +2,9 @@
 
   sdt6d demo   render a small multi-view bin scene, fuse it into a sparse TSDF, write PLY + PNG
   sdt6d synth  generate a synthetic multi-view bin-picking dataset in BOP layout
-  sdt6d eval-bop  score BOP-format pose estimates (BOP24 AP) against a BOP dataset
+  sdt6d train    train the network from a YAML config
+  sdt6d predict  checkpoint + BOP dataset -> BOP results CSV
+  sdt6d eval     score BOP-format pose estimates (BOP24 AP) against a BOP dataset (alias eval-bop)
 
 Sub-command modules are imported only when chosen, so `sdt6d --help` stays fast.
 """
@@ -16,7 +18,10 @@ import sys
 COMMANDS = {
     "demo": ("sdt6d_warp.demo", "render a multi-view bin scene, fuse it into a sparse TSDF, write PLY + PNG"),
     "synth": ("sdt6d_warp.data.synth_cli", "generate a synthetic multi-view bin-picking dataset (BOP layout)"),
-    "eval-bop": ("sdt6d_warp.metrics.eval_cli", "score BOP-format pose estimates (BOP24 AP: MSSD, MSPD, MSSD mm)"),
+    "train": ("sdt6d_warp.train.train_cmd", "train SDT-6D from a YAML config (checkpoints, TensorBoard, validation)"),
+    "predict": ("sdt6d_warp.train.predict_cmd", "run a checkpoint over a BOP dataset and write the BOP results CSV"),
+    "eval": ("sdt6d_warp.metrics.eval_cli", "score BOP-format pose estimates (BOP24 AP: MSSD, MSPD, MSSD mm)"),
+    "eval-bop": ("sdt6d_warp.metrics.eval_cli", "the same as eval (the earlier name)"),
 }
 
 

@@ -290,8 +290,9 @@ class WindowAttention(nn.Module):
     def forward(self, x: SparseTensor) -> torch.Tensor:
         _check_input(self, x, self.channels)
         self.window_voxels(x)  # a missing voxel_size raises, also for an empty input
-        if len(x) == 0:
-            return self.proj(x.features)
+        if len(x) == 0:  # still through qkv, so every parameter gets its (zero) gradient
+            v = self.qkv(x.features).unflatten(-1, (3, self.channels))[:, 2]
+            return self.proj(v)
         plan = self.plan(x)
         return self.proj(self.attend(self.project(x, plan), plan))
 

@@ -1,0 +1,110 @@
+"""From depth views to the network's input: fusion, per-voxel features, and batching of scenes.
+
+`SceneFuser` turns a multi-view sample (depths in metres, intrinsics, world->camera extrinsics)
+into the fused representation the config asks for:
+  "tsdf"  the sparse TSDF read-out P_sdf = (x, y, z, phi) of every observed voxel (paper Sec. 3.2,
+          theta_tsdf = theta, truncation 8 theta), optionally limited to |phi| <= tsdf_max_abs_phi;
+  "pc"    the union of the back-projected points of all views.
+It also keeps the scene points that ICP refines against (the point cloud averaged per voxel of
+theta). One SparseTSDF is reused across scenes (reset, or rebuilt larger when a scene needs more
+blocks).
+
+`batch_scenes` voxelises several fused scenes into one SparseTensor (batch index per scene, each
+scene with its own origin) with 4 feature channels: TSDF: mean phi and the centroid offset of the
+voxel's points from its centre in units of theta; PC: log(1 + point count) and that offset.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..hashmap import HashTableFullError
+from ..sparse.ops import voxelize
+from ..sparse.tensor import SparseTensor
+
+
+@dataclass
+class FusedScene:
+    """One scene's fused input: points (P, 3) float32 world metres, point features (P, 1) (phi for
+    TSDF, None for PC), and icp_points (Q, 3) float32, the scene surface for refinement."""
+
+    points: torch.Tensor
+    point_features: torch.Tensor | None
+    icp_points: torch.Tensor
+
+
+class SceneFuser:
+    """Fuses multi-view samples on one device (see the module docstring)."""
+
+    def __init__(self, representation: str, voxel_size: float, device="cpu", tsdf_max_abs_phi: float = 1.0,
+                 max_blocks: int = 1 << 13, depth_max: float = 3.0):
+        if representation not in ("tsdf", "pc"):
+            raise ValueError(f"representation must be 'tsdf' or 'pc', got {representation!r}")
+        self.representation = representation
+        self.voxel_size = float(voxel_size)
+        self.device = torch.device(device)
+        self.tsdf_max_abs_phi = float(tsdf_max_abs_phi)
+        self.depth_max = float(depth_max)
+        self._max_blocks = int(max_blocks)
+        self._volume = None
+
+    def _tsdf(self):
+        from ..tsdf import SparseTSDF
+
+        if self._volume is None:
+            self._volume = SparseTSDF(self.voxel_size, max_blocks=self._max_blocks, device=str(self.device))
+        else:
+            self._volume.reset()
+        return self._volume
+
+    def _depths(self, depths):
+        return [torch.as_tensor(np.ascontiguousarray(d), device=self.device) for d in depths]
+
+    def fuse(self, depths, Ks, T_w2c) -> FusedScene:
+        """depths: C arrays (H, W) float32 metres (0 = none); Ks (C, 3, 3); T_w2c (C, 4, 4)."""
+        from ..tsdf import fuse_point_cloud
+
+        views = self._depths(depths)
+        Ks = np.asarray(Ks, dtype=np.float64)
+        T_w2c = np.asarray(T_w2c, dtype=np.float64)
+        icp_points = fuse_point_cloud(views, Ks, T_w2c, depth_scale=1.0, depth_max=self.depth_max,
+                                      voxel_size=self.voxel_size)
+        if self.representation == "pc":
+            points = fuse_point_cloud(views, Ks, T_w2c, depth_scale=1.0, depth_max=self.depth_max)
+            return FusedScene(points.float(), None, icp_points.float())
+        while True:
+            volume = self._tsdf()
+            try:
+                volume.integrate_views(views, Ks, T_w2c, depth_scale=1.0, depth_max=self.depth_max)
+                break
+            except HashTableFullError:
+                # a scene larger than any before: a volume four times larger, then the scene again
+                self._max_blocks *= 4
+                self._volume = None
+        p_sdf = volume.to_points_sdf()
+        if self.tsdf_max_abs_phi < 1.0:
+            p_sdf = p_sdf[p_sdf[:, 3].abs() <= self.tsdf_max_abs_phi]
+        return FusedScene(p_sdf[:, :3].float().contiguous(), p_sdf[:, 3:4].float().contiguous(), icp_points.float())
+
+    def fuse_sample(self, sample) -> FusedScene:
+        """A MultiViewSample (data.sample) fused."""
+        return self.fuse(sample.depths, sample.Ks, sample.T_w2c)
+
+
+def batch_scenes(scenes: list[FusedScene], representation: str, voxel_size: float) -> SparseTensor:
+    """One SparseTensor over the scenes (batch index = position in the list), 4 channels."""
+    if not scenes:
+        raise ValueError("batch_scenes needs at least one scene")
+    device = scenes[0].points.device
+    points = torch.cat([s.points for s in scenes])
+    batch = torch.cat([torch.full((len(s.points),), i, dtype=torch.int32, device=device) for i, s in enumerate(scenes)])
+    if representation == "tsdf":
+        phi = torch.cat([s.point_features for s in scenes])
+        x, _, _ = voxelize(points, phi, voxel_size, batch=batch, batch_size=len(scenes), centroid_offset=True)
+        return x
+    x, point_to_voxel, _ = voxelize(points, None, voxel_size, batch=batch, batch_size=len(scenes),
+                                    centroid_offset=True)
+    count = torch.bincount(point_to_voxel, minlength=len(x)).to(x.features.dtype)
+    return x.replace_feature(torch.cat([torch.log1p(count)[:, None], x.features], dim=1))

@@ -1,0 +1,103 @@
+"""Atomic checkpoints that resume a run exactly, and load with torch.load(weights_only=True).
+
+A checkpoint is one dict: model, optimizer, scheduler and grad-scaler state, the random states of
+torch (CPU and CUDA), numpy and Python, the position in the run (epoch, step within the epoch,
+global step), the best validation figure so far and the config as a plain mapping. Everything in
+it is a tensor, a number, a string or a container of those, so the safe unpickler loads it (the
+numpy generator state is stored as a tensor, Python's as nested lists).
+
+Writing goes to a temporary file in the same folder, is flushed and fsynced, then renamed over
+the target (POSIX rename is atomic), and the folder is fsynced: a run killed mid-write leaves the
+previous checkpoint intact and no partial file under the final name.
+"""
+from __future__ import annotations
+
+import os
+import random
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from sdt6d_warp.model.config import differences
+
+from .config import ExperimentConfig, config_from_mapping
+
+
+class CheckpointMismatch(ValueError):
+    """A checkpoint written with another config than the one asked for."""
+
+
+def rng_state() -> dict:
+    np_state = np.random.get_state()
+    py_state = random.getstate()
+    state = {
+        "torch": torch.get_rng_state(),
+        "numpy": {"keys": torch.as_tensor(np_state[1].astype(np.int64)), "pos": int(np_state[2]),
+                  "has_gauss": int(np_state[3]), "cached_gaussian": float(np_state[4])},
+        "python": [py_state[0], list(py_state[1]), py_state[2]],
+    }
+    if torch.cuda.is_available():
+        state["cuda"] = torch.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict) -> None:
+    torch.set_rng_state(state["torch"])
+    n = state["numpy"]
+    np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"]))
+    py = state["python"]
+    random.setstate((py[0], tuple(py[1]), py[2]))
+    if "cuda" in state and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(state["cuda"])
+
+
+def save_checkpoint(path: str | Path, payload: dict) -> None:
+    """torch.save through a temporary file, fsync, rename, fsync of the folder."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(payload, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    dir_fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        os.fsync(dir_fd)
+    finally:
+        os.close(dir_fd)
+
+
+def load_checkpoint(path: str | Path, map_location: Any = "cpu") -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"checkpoint {path}: no such file")
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as exc:  # noqa: BLE001 - a damaged or foreign file: say which
+        raise ValueError(f"checkpoint {path}: cannot be read ({type(exc).__name__}: {exc})") from None
+
+
+# fields that may differ between a checkpoint and the run that resumes it (they do not change
+# what the network computes or how the run proceeds up to the saved step)
+RESUMABLE_CHANGES = ("train.epochs", "train.validate_every", "train.checkpoint_every", "train.log_every",
+                     "data.num_workers", "data.cache_dir", "data.val_scenes", "decode.")
+
+
+def check_config(checkpoint: dict, config: ExperimentConfig, path: str | Path, allow: tuple = ()) -> ExperimentConfig:
+    """The checkpoint's config; raises CheckpointMismatch naming every differing field (except
+    those starting with a name in `allow`)."""
+    saved = config_from_mapping(checkpoint["config"], f"{path}: config")
+    diff = [d for d in differences(saved, config) if not any(d.startswith(a) for a in allow)]
+    if diff:
+        raise CheckpointMismatch(f"checkpoint {path} was written with another config; differing fields: "
+                                 + "; ".join(diff))
+    return saved

@@ -1,0 +1,128 @@
+"""`sdt6d train` and `sdt6d predict` (also `python -m sdt6d_warp.train`).
+
+  sdt6d train --config FILE [--out DIR] [--resume CKPT] [--device cuda:0] [--set key=value ...]
+              [--max-steps N] [--time-limit SECONDS]
+  sdt6d predict --checkpoint CKPT --dataset DIR [--split test] [--out results.csv] [--device]
+
+Errors a user makes (a missing file, an unknown config key, a checkpoint of another config, CUDA
+asked for where there is none) print one line and exit with status 2, without a traceback.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+
+class UsageError(Exception):
+    """A mistake in the command's arguments or inputs, reported in one line."""
+
+
+def check_device(device: str) -> str:
+    import torch
+
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise UsageError(f"--device {device}: this torch build sees no CUDA device (torch {torch.__version__})")
+    if not (device == "cpu" or device.startswith("cuda")):
+        raise UsageError(f"--device must be cpu or cuda[:N], got {device!r}")
+    return device
+
+
+def add_train_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", required=True, help="YAML config (a path, or a shipped name such as tiny.yaml)")
+    p.add_argument("--out", default="runs/sdt6d", help="run folder: checkpoints, config.yaml, tb/ (default runs/sdt6d)")
+    p.add_argument("--resume", default=None, help="checkpoint to continue from (e.g. RUN/last.pt)")
+    p.add_argument("--device", default="cpu", help="cpu or cuda[:N]")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config field, e.g. --set train.epochs=2 (repeatable)")
+    p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (checkpoint kept)")
+    p.add_argument("--time-limit", type=float, default=None, help="stop after this many seconds (checkpoint kept)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run_train(args) -> int:
+    from sdt6d_warp.model.config import ConfigError
+
+    from .checkpoint import CheckpointMismatch
+    from .config import load_config
+    from .loop import Trainer
+
+    try:
+        device = check_device(args.device)
+        config = load_config(args.config, args.overrides)
+        if args.resume is not None and not Path(args.resume).is_file():
+            raise UsageError(f"--resume {args.resume}: no such checkpoint")
+        trainer = Trainer(config, args.out, device, resume=args.resume, progress=not args.no_progress)
+    except (UsageError, ConfigError, CheckpointMismatch, FileNotFoundError) as exc:
+        print(f"sdt6d train: {exc}", file=sys.stderr)
+        return 2
+    trainer.fit(max_steps=args.max_steps, time_limit=args.time_limit)
+    last = trainer.history[-1] if trainer.history else {}
+    summary = ", ".join(f"{k} {last[k]:.3f}" for k in ("AP", "AP25", "AP25mm") if k in last)
+    print(f"trained to step {trainer.global_step} (epoch {trainer.epoch}); checkpoint {trainer.out_dir / 'last.pt'}"
+          + (f"; last validation: {summary}" if summary else ""))
+    return 0
+
+
+def add_predict_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--checkpoint", required=True)
+    p.add_argument("--dataset", required=True, help="BOP dataset folder")
+    p.add_argument("--split", default="test")
+    p.add_argument("--out", default="results.csv", help="BOP results CSV to write")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--no-progress", action="store_true")
+
+
+def run_predict(args) -> int:
+    import torch
+
+    from sdt6d_warp.data.bop import BopFormatError
+    from sdt6d_warp.model.config import ConfigError
+    from sdt6d_warp.model.sdt6d import SDT6D
+
+    from .checkpoint import load_checkpoint
+    from .config import config_from_mapping
+    from .data import BopScenes
+    from .predict import Predictor
+
+    try:
+        device = check_device(args.device)
+        if not Path(args.dataset).is_dir():
+            raise UsageError(f"--dataset {args.dataset}: no such folder")
+        state = load_checkpoint(args.checkpoint, map_location=device)
+        config = config_from_mapping(state["config"], f"{args.checkpoint}: config")
+        objects = _objects_for(config, args.dataset, args.split)
+        model = SDT6D(config.model).to(device)
+        model.load_state_dict(state["model"])
+        config.data.root = args.dataset
+        scenes = BopScenes(config.data, args.split, objects)
+    except (UsageError, ConfigError, FileNotFoundError, ValueError, BopFormatError) as exc:
+        print(f"sdt6d predict: {exc}", file=sys.stderr)
+        return 2
+    predictor = Predictor(model, objects.to(device), config, device)
+    with torch.no_grad():
+        n = predictor.predict_dataset(scenes, args.out, progress=not args.no_progress)
+    print(f"wrote {n} estimates for {len(scenes)} groups to {args.out}")
+    return 0
+
+
+def _objects_for(config, dataset_root, split: str):
+    """The model's objects in the class order it was trained with: the generator's parts for a
+    synthetic config, else the models of the dataset (config.data.obj_ids, or all of them)."""
+    from sdt6d_warp.data.bop import BopDataset
+    from sdt6d_warp.model.objects import ObjectSet
+
+    from .data import part_library
+
+    t = config.targets
+    if config.data.source == "synthetic":
+        return ObjectSet.from_part_library(part_library(config.data), t.model_points, t.rot_points)
+    dataset = BopDataset(dataset_root, split=split, sensors=config.data.sensors)
+    return ObjectSet.from_bop(dataset, config.data.obj_ids, t.model_points, t.rot_points)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = argparse.ArgumentParser(prog="python -m sdt6d_warp.train", description="train SDT-6D")
+    add_train_arguments(parser)
+    return run_train(parser.parse_args(argv))

@@ -1,0 +1,281 @@
+"""Trainer: the SDT-6D training loop (paper Sec. 4.2) on one device.
+
+One step: a batch of scenes is fused and voxelised (data.Batcher), the criterion assigns every
+input voxel to its GT instance, the network runs (RoI head only during the warm-up epochs,
+all stages after; top-K also keeps the GT object voxels it missed for force_gt_epochs), the
+criterion gives the named loss terms, and their weighted sum (Eq. 9) is back-propagated under
+the configured precision, clipped and stepped with AdamW on a warm-up + cosine schedule.
+
+Reproducibility: the epoch's scene order comes from a generator seeded by (seed, epoch), the
+augmentation of a scene from (seed, epoch, scene), the Chamfer subset from (seed, step); the
+sparse engine sums in a fixed order. So a run resumed from a checkpoint at step s computes the
+same losses after s as the uninterrupted run, and the checkpoint records where it stood.
+
+A loss term that is NaN or infinite stops the run (NonFiniteLoss) naming the term, the step and
+the scenes of the batch; the last checkpoint written stays the last good one. Rank, sampler and
+logging decisions sit in this class alone (is_main, the order of an epoch), so data-parallel
+training can wrap it without rework.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sdt6d_warp.model.criterion import SDT6DCriterion
+from sdt6d_warp.model.losses import total_loss
+from sdt6d_warp.model.objects import ObjectSet
+from sdt6d_warp.model.sdt6d import SDT6D
+
+from . import checkpoint as ckpt
+from .config import ExperimentConfig, dump_config
+from .data import Batcher, BopScenes, SyntheticScenes, collate_scenes, environment_workers, part_library
+
+
+class NonFiniteLoss(RuntimeError):
+    """A loss term became NaN or infinite."""
+
+
+def build_objects(config: ExperimentConfig) -> tuple[ObjectSet, object]:
+    """(ObjectSet, the source of eval models: a PartLibrary or a BopDataset)."""
+    d, t = config.data, config.targets
+    if d.source == "synthetic":
+        library = part_library(d)
+        return ObjectSet.from_part_library(library, t.model_points, t.rot_points), library
+    from sdt6d_warp.data.bop import BopDataset
+
+    dataset = BopDataset(d.root, split=d.train_split, sensors=d.sensors)
+    return ObjectSet.from_bop(dataset, d.obj_ids, t.model_points, t.rot_points), dataset
+
+
+def build_datasets(config: ExperimentConfig, objects: ObjectSet, device: str, library=None):
+    d = config.data
+    if d.source == "synthetic":
+        gen_device = device if str(device).startswith("cuda") else "cpu"
+        train = SyntheticScenes(d, d.train_seed, d.train_scenes, gen_device, library)
+        val = SyntheticScenes(d, d.val_seed, d.val_scenes, gen_device, train.library) if d.val_scenes else None
+        return train, val
+    train = BopScenes(d, d.train_split, objects)
+    val = BopScenes(d, d.val_split, objects) if d.val_scenes else None
+    return train, val
+
+
+def lr_lambda(step: int, warmup: int, total: int, min_ratio: float) -> float:
+    if warmup and step < warmup:
+        return (step + 1) / warmup
+    span = max(total - warmup, 1)
+    progress = min(max(step - warmup, 0) / span, 1.0)
+    return min_ratio + (1 - min_ratio) * 0.5 * (1 + math.cos(math.pi * progress))
+
+
+@dataclass
+class StepResult:
+    step: int
+    epoch: int
+    terms: dict
+    loss: float
+    stats: dict = field(default_factory=dict)
+    seconds: float = 0.0
+
+
+class Trainer:
+    def __init__(self, config: ExperimentConfig, out_dir: str | Path, device: str = "cpu",
+                 resume: str | Path | None = None, progress: bool = True, tensorboard: bool = True):
+        self.config = config
+        self.out_dir = Path(out_dir)
+        self.device = torch.device(device)
+        self.progress = progress
+        self.is_main = True
+        tc = config.train
+        torch.manual_seed(tc.seed)
+        np.random.seed(tc.seed % 2**32)
+        if tc.deterministic:
+            torch.use_deterministic_algorithms(True, warn_only=True)
+        self.objects, self.model_source = build_objects(config)
+        self.objects = self.objects.to(self.device)
+        self.model = SDT6D(config.model).to(self.device)
+        self.criterion = SDT6DCriterion(config.model, config.targets, self.objects)
+        library = self.model_source if config.data.source == "synthetic" else None
+        self.train_set, self.val_set = build_datasets(config, self.objects, str(self.device), library)
+        self.batcher = Batcher(config.model, config.data, self.device, tc.seed)
+        self.steps_per_epoch = tc.steps_per_epoch or max(len(self.train_set) // tc.batch_size, 1)
+        self.total_steps = tc.epochs * self.steps_per_epoch
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=tc.lr, betas=tuple(tc.betas),
+                                           weight_decay=tc.weight_decay)
+        self.scheduler = torch.optim.lr_scheduler.LambdaLR(
+            self.optimizer, lambda s: lr_lambda(s, tc.warmup_steps, self.total_steps, tc.min_lr_ratio))
+        self.use_autocast = self.device.type == "cuda" and tc.precision != "fp32"
+        self.autocast_dtype = torch.bfloat16 if tc.precision == "bf16" else torch.float16
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.device.type == "cuda" and tc.precision == "fp16")
+        self.epoch, self.step_in_epoch, self.global_step = 0, 0, 0
+        self.best = -math.inf
+        self.history: list = []
+        if resume is not None:
+            self._restore(resume)
+        self.writer = None
+        if tensorboard and self.is_main:
+            from torch.utils.tensorboard import SummaryWriter
+
+            self.writer = SummaryWriter(str(self.out_dir / "tb"))
+        if self.is_main:
+            self.out_dir.mkdir(parents=True, exist_ok=True)
+            (self.out_dir / "config.yaml").write_text(dump_config(config))
+
+    # ------------------------------------------------------------------------------------------
+    # state
+    def state(self) -> dict:
+        return {
+            "model": self.model.state_dict(), "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict(), "scaler": self.scaler.state_dict(),
+            "rng": ckpt.rng_state(), "epoch": self.epoch, "step_in_epoch": self.step_in_epoch,
+            "global_step": self.global_step, "best": self.best, "history": self.history,
+            "config": self.config.to_dict(),
+        }
+
+    def save(self, name: str = "last.pt") -> Path:
+        path = self.out_dir / name
+        if self.is_main:
+            ckpt.save_checkpoint(path, self.state())
+        return path
+
+    def _restore(self, path) -> None:
+        state = ckpt.load_checkpoint(path, map_location=self.device)
+        ckpt.check_config(state, self.config, path, allow=ckpt.RESUMABLE_CHANGES)
+        self.model.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.scheduler.load_state_dict(state["scheduler"])
+        self.scaler.load_state_dict(state["scaler"])
+        ckpt.set_rng_state(state["rng"])
+        self.epoch, self.step_in_epoch = int(state["epoch"]), int(state["step_in_epoch"])
+        self.global_step, self.best = int(state["global_step"]), float(state["best"])
+        self.history = list(state["history"])
+
+    # ------------------------------------------------------------------------------------------
+    # one step
+    def epoch_order(self, epoch: int) -> list[int]:
+        g = torch.Generator().manual_seed(self.config.train.seed * 1_000_003 + epoch)
+        n = len(self.train_set)
+        need = self.steps_per_epoch * self.config.train.batch_size
+        reps = -(-need // n)
+        return torch.cat([torch.randperm(n, generator=g) for _ in range(reps)])[:need].tolist()
+
+    def stage(self, epoch: int) -> str:
+        return "roi" if epoch < self.config.train.roi_warmup_epochs else "all"
+
+    def train_step(self, scenes, epoch: int) -> StepResult:
+        tc = self.config.train
+        start = time.perf_counter()
+        self.model.train()
+        batch = self.batcher(scenes, epoch=epoch, train=True)
+        stage = self.stage(epoch)
+        instance = self.criterion.assign(batch.x, batch.gt)
+        force = (instance >= 0) if epoch < tc.roi_warmup_epochs + tc.force_gt_epochs else None
+        gen = torch.Generator(device="cpu").manual_seed(tc.seed * 7_919 + self.global_step)
+        with torch.autocast(self.device.type, dtype=self.autocast_dtype, enabled=self.use_autocast):
+            out = self.model(batch.x, force_keep=force, stages=stage)
+        terms, stats = self.criterion(batch.x, out, batch.gt, instance, gen)
+        values = torch.stack([v.detach().float() for v in terms.values()]).tolist()  # one host read per step
+        for name, value in zip(terms, values):
+            if not math.isfinite(value):
+                raise NonFiniteLoss(f"loss term '{name}' is {value} at step {self.global_step} (epoch {epoch}); "
+                                    f"scenes of the batch: {', '.join(batch.keys)}")
+        loss = total_loss(terms, self.config.targets.loss_weights)
+        self.optimizer.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        self.scaler.unscale_(self.optimizer)
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), tc.grad_clip)
+        self.scaler.step(self.optimizer)
+        self.scaler.update()
+        self.scheduler.step()
+        term_values = dict(zip(terms, values))
+        weighted = sum(self.config.targets.loss_weights[k] * v for k, v in term_values.items())
+        return StepResult(self.global_step, epoch, term_values, weighted, stats, time.perf_counter() - start)
+
+    # ------------------------------------------------------------------------------------------
+    # the run
+    def _log_step(self, r: StepResult) -> None:
+        if self.writer is None or r.step % self.config.train.log_every:
+            return
+        for k, v in r.terms.items():
+            self.writer.add_scalar(f"loss/{k}", v, r.step)
+        self.writer.add_scalar("loss/total", r.loss, r.step)
+        self.writer.add_scalar("lr", self.scheduler.get_last_lr()[0], r.step)
+        for k, v in r.stats.items():
+            self.writer.add_scalar(f"stats/{k}", float(v), r.step)
+        if self.device.type == "cuda":
+            self.writer.add_scalar("memory/peak_gb", torch.cuda.max_memory_allocated(self.device) / 2**30, r.step)
+
+    def fit(self, max_steps: int | None = None, time_limit: float | None = None) -> list[StepResult]:
+        """Train until the configured epochs end, or `max_steps` more steps, or `time_limit`
+        seconds have passed (a checkpoint is written when it stops early)."""
+        from torch.utils.data import DataLoader
+        from tqdm import tqdm
+
+        tc = self.config.train
+        results: list[StepResult] = []
+        began = time.perf_counter()
+        workers = environment_workers(self.config.data.num_workers)
+        if self.config.data.source == "synthetic" and self.device.type == "cuda":
+            workers = 0  # the generator runs on the GPU in this process
+        bar = tqdm(total=self.total_steps, initial=self.global_step, disable=not (self.progress and self.is_main),
+                   desc="train", unit="step", dynamic_ncols=True)
+        stopped = False
+        while self.epoch < tc.epochs and not stopped:
+            order = self.epoch_order(self.epoch)[self.step_in_epoch * tc.batch_size:]
+            loader = DataLoader(self.train_set, batch_size=tc.batch_size, sampler=order, collate_fn=collate_scenes,
+                                num_workers=workers)
+            for scenes in loader:
+                r = self.train_step(scenes, self.epoch)
+                self.global_step += 1
+                self.step_in_epoch += 1
+                results.append(r)
+                self._log_step(r)
+                bar.update(1)
+                bar.set_postfix({**{k: f"{v:.3g}" for k, v in r.terms.items()},
+                                 "scenes/s": f"{tc.batch_size / max(r.seconds, 1e-9):.2f}"}, refresh=False)
+                if tc.checkpoint_every and self.global_step % tc.checkpoint_every == 0:
+                    self.save()
+                if (max_steps is not None and len(results) >= max_steps) or \
+                        (time_limit is not None and time.perf_counter() - began > time_limit):
+                    stopped = True
+                    break
+            if stopped and self.step_in_epoch < self.steps_per_epoch:
+                break
+            self._end_epoch()
+        bar.close()
+        self.save()
+        return results
+
+    def _end_epoch(self) -> None:
+        tc = self.config.train
+        finished = self.epoch
+        self.epoch += 1
+        self.step_in_epoch = 0
+        record = {"epoch": finished, "step": self.global_step}
+        if self.val_set is not None and tc.validate_every and (finished + 1) % tc.validate_every == 0 \
+                and self.stage(finished) == "all":
+            metrics = self.validate()
+            record.update(metrics)
+            if self.writer is not None:
+                for k in ("AP", "AP25", "AP25mm", "roi_recall"):
+                    if k in metrics and metrics[k] == metrics[k]:
+                        self.writer.add_scalar(f"val/{k}", metrics[k], self.global_step)
+            value = metrics.get(tc.best_metric, float("nan"))
+            if value == value and value > self.best:
+                self.best = value
+                self.history.append(record)
+                self.save("best.pt")
+                self.save()
+                return
+        self.history.append(record)
+        self.save()
+
+    def validate(self) -> dict:
+        from .predict import Predictor
+
+        predictor = Predictor(self.model, self.objects, self.config, self.device, batcher=self.batcher)
+        return predictor.evaluate_scenes(self.val_set, self.model_source, progress=self.progress and self.is_main)

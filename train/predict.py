@@ -1,0 +1,101 @@
+"""Predictor: a trained network -> detections -> BOP results CSV and scores.
+
+`Predictor.detect(scenes)` fuses a batch of scenes, runs the network in eval mode, decodes the
+votes (DBSCAN, per-cluster aggregation) and refines every instance with one batched ICP call
+(model.decode). `predict_dataset` walks a BOP split's multi-view groups and writes the results
+CSV in the reference view's frame with the time per group (BOP's `time` column: fusion, network,
+decoding and ICP of that group). `evaluate_scenes` scores in-memory scenes (validation during
+training) with the BOP24 metrics and adds the RoI recall of the ground-truth object voxels.
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from sdt6d_warp.metrics.bop_ap import evaluate_bop24
+from sdt6d_warp.metrics.results_io import write_bop_results
+from sdt6d_warp.metrics.sample_eval import detections_to_estimates, eval_models_of_parts, image_gt_of_sample
+from sdt6d_warp.model.decode import decode
+from sdt6d_warp.model.objects import ObjectSet
+from sdt6d_warp.model.sdt6d import SDT6D
+
+from .config import ExperimentConfig
+from .data import Batcher, TrainScene
+
+
+class Predictor:
+    def __init__(self, model: SDT6D, objects: ObjectSet, config: ExperimentConfig, device, batcher: Batcher | None = None):
+        self.model, self.objects, self.config = model, objects, config
+        self.device = torch.device(device)
+        self.batcher = batcher or Batcher(config.model, config.data, self.device, config.train.seed)
+        self.use_autocast = self.device.type == "cuda" and config.train.precision != "fp32"
+        self.autocast_dtype = torch.bfloat16 if config.train.precision == "bf16" else torch.float16
+
+    @torch.no_grad()
+    def detect(self, scenes: list[TrainScene]):
+        """(per-scene detection dicts {obj_ids, scores, poses (model->world)}, seconds, batch)."""
+        start = time.perf_counter()
+        was_training = self.model.training
+        self.model.eval()
+        batch = self.batcher(scenes, train=False)
+        with torch.autocast(self.device.type, dtype=self.autocast_dtype, enabled=self.use_autocast):
+            out = self.model(batch.x)
+        det = decode(batch.x, out, self.objects, self.config.decode, [f.icp_points for f in batch.fused])
+        per_scene = []
+        for b in range(len(scenes)):
+            d = det.of_scene(b)
+            per_scene.append({"obj_ids": d.obj_ids.cpu().numpy(), "scores": d.scores.cpu().numpy(),
+                              "poses": d.poses.cpu().numpy()})
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        self.model.train(was_training)
+        return per_scene, time.perf_counter() - start, (batch, out)
+
+    def evaluate_scenes(self, dataset, model_source, progress: bool = True) -> dict:
+        """BOP24 AP (AP, AP25, AP25mm, per object) and RoI recall over every scene of `dataset`."""
+        from tqdm import tqdm
+
+        from sdt6d_warp.metrics import bop_eval
+
+        samples, dets, times, recalls = [], [], [], []
+        for i in tqdm(range(len(dataset)), desc="validate", unit="scene", disable=not progress, leave=False):
+            scene = dataset[i]
+            per_scene, seconds, (batch, out) = self.detect([scene])
+            instance = self.model_criterion_assign(batch)
+            fg = instance >= 0
+            kept = out.roi.keep[out.roi.fine_to_coarse]
+            recalls.append(float((kept & fg).sum()) / max(int(fg.sum()), 1))
+            samples.append(scene.sample)
+            dets.append(per_scene[0])
+            times.append(seconds)
+        estimates = detections_to_estimates(samples, dets, times)
+        gt = dict(image_gt_of_sample(s) for s in samples)
+        if hasattr(model_source, "parts"):
+            models = eval_models_of_parts(model_source.parts)
+        else:
+            models = bop_eval.eval_models(model_source, self.objects.obj_ids)
+        scores = evaluate_bop24(estimates, gt, models, exclude_obj_ids=self.config.data.exclude_obj_ids)
+        scores["roi_recall"] = float(np.mean(recalls)) if recalls else float("nan")
+        scores["seconds_per_scene"] = float(np.mean(times)) if times else float("nan")
+        return scores
+
+    def model_criterion_assign(self, batch):
+        from sdt6d_warp.model.targets import assign_voxels
+
+        return assign_voxels(batch.x, batch.gt, self.objects,
+                             self.config.targets.object_distance_for(self.config.model.voxel_size))
+
+    def predict_dataset(self, dataset, out_csv: str | Path, progress: bool = True) -> int:
+        """Write the BOP results CSV of every group of a BopScenes dataset; returns the count."""
+        from tqdm import tqdm
+
+        estimates = []
+        for i in tqdm(range(len(dataset)), desc="predict", unit="group", disable=not progress):
+            scene = dataset[i]
+            per_scene, seconds, _ = self.detect([scene])
+            estimates += detections_to_estimates([scene.sample], per_scene, [seconds])
+        write_bop_results(out_csv, estimates, unit="m")
+        return len(estimates)
