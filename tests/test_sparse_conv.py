@@ -306,3 +306,23 @@ def test_cpu_cuda_parity_and_half(cuda_device, algo):
     torch.testing.assert_close(y.float().cpu(), outs["cpu"][0], atol=2e-2, rtol=2e-2)
     torch.testing.assert_close(gx.float().cpu(), outs["cpu"][1], atol=2e-2, rtol=2e-2)
     torch.testing.assert_close(gw.float().cpu(), outs["cpu"][2], atol=1e-1, rtol=2e-2)
+
+
+def test_sequential_runs_every_module_on_empty_input(device):
+    # an empty selection (after thresholding or top-K) must pass through every layer, dense ones
+    # included, and come out with the last layer's channels: (0, C_out) features, (0, 4) indices
+    empty = torch.zeros((0, 4), dtype=torch.int32, device=device)
+    x = SparseTensor(torch.zeros((0, CIN), device=device, requires_grad=True), empty, [8, 8, 8], BATCH)
+    net = SparseSequential(
+        SubMConv3d(CIN, 8, 3, indice_key="s0"), torch.nn.Linear(8, 6), torch.nn.BatchNorm1d(6), torch.nn.ReLU(),
+        SubMConv3d(6, 7, 3, indice_key="s1"),
+        SparseConv3d(7, 16, 3, 2, 1, indice_key="d0"), torch.nn.Linear(16, 12),
+        SparseInverseConv3d(12, COUT, 3, indice_key="d0"), torch.nn.Linear(COUT, 2),
+    ).to(device).train()
+    y = net(x)
+    assert y.features.shape == (0, 2) and y.indices.shape == (0, 4) and y.spatial_shape == [8, 8, 8]
+    # running statistics untouched by an empty batch (their initial values: mean 0, var 1)
+    assert torch.equal(net[2].running_mean.cpu(), torch.zeros(6))
+    assert torch.equal(net[2].running_var.cpu(), torch.ones(6))
+    y.features.sum().backward()
+    assert all(p.grad is not None and bool((p.grad == 0).all()) for p in net.parameters())

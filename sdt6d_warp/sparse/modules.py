@@ -10,7 +10,7 @@ Kernel maps travel on SparseTensor.indice_dict under `indice_key`, as in spconv:
 carries a copy of its input's dict plus the map it built; submanifold layers with the same key
 reuse one map; an inverse conv reads the map of the strided conv with its key and restores
 that conv's input sites (rows, order and grid). SparseSequential applies modules that are not
-sparse (BatchNorm1d, ReLU, ...) to .features.
+sparse (BatchNorm1d, ReLU, ...) to .features, empty tensors included.
 """
 from __future__ import annotations
 
@@ -224,9 +224,12 @@ class SparseSequential(SparseModule):
         return len(self._modules)
 
     def forward(self, x):
+        # Every module runs, also on an empty tensor (thresholding and top-K can select nothing):
+        # torch's layers take (0, C) features, so the channel count stays right through the chain
+        # (BatchNorm leaves its running statistics alone on an empty batch).
         for module in self._modules.values():
             if isinstance(module, SparseModule) or not isinstance(x, SparseTensor):
                 x = module(x)
-            elif len(x):
+            else:
                 x = x.replace_feature(module(x.features))
         return x
