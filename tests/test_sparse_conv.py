@@ -326,3 +326,21 @@ def test_sequential_runs_every_module_on_empty_input(device):
     assert torch.equal(net[2].running_var.cpu(), torch.ones(6))
     y.features.sum().backward()
     assert all(p.grad is not None and bool((p.grad == 0).all()) for p in net.parameters())
+
+
+@pytest.mark.parametrize("bad_row,got", [([0, 7, 0, 0], "x 0..7"), ([0, 0, 6, 0], "y 0..6"), ([0, 0, 0, 5], "z 0..5"),
+                                         ([0, 0, -1, 0], "y -1..5"), ([2, 0, 0, 0], "batch 0..2"),
+                                         ([-1, 0, 0, 0], "batch -1..1")])
+def test_sparse_tensor_rejects_sites_off_the_grid(device, bad_row, got):
+    # SHAPE = [7, 6, 5], BATCH = 2: the bad row lies one step past the grid on one axis
+    idx = torch.tensor([[0, 0, 0, 0], [1, 6, 5, 4], bad_row], dtype=torch.int32, device=device)
+    feats = torch.zeros(3, CIN, device=device)
+    with pytest.raises(ValueError, match=rf"indices: sites must lie in batch 0\.\.1 .*got .*{got}"):
+        SparseTensor(feats, idx, SHAPE, BATCH)
+    # the hot-loop escape: no check at construction, the kernel map still refuses the site
+    x = SparseTensor(feats, idx, SHAPE, BATCH, check_indices=False)
+    with pytest.raises(ValueError, match="outside"):
+        SubMConv3d(CIN, 4, 3).to(device)(x)
+    # the corners of the grid itself are accepted
+    ok = SparseTensor(feats[:2], idx[:2], SHAPE, BATCH)
+    assert len(ok) == 2

@@ -297,7 +297,8 @@ def test_coarsen_is_deterministic_and_rejects_bad_factor(device):
     with pytest.raises(ValueError, match="reduce"):
         coarsen(x, 2, reduce="sum")
     outside = SparseTensor(x.features[:2], torch.tensor([[0, 1, 1, 1], [0, 40, 0, 0]], dtype=torch.int32,
-                                                        device=device), [40, 40, 40], 2)
+                                                        device=device), [40, 40, 40], 2,
+                           check_indices=False)  # coarsen's own guard, for tensors built unchecked
     with pytest.raises(ValueError, match="1 sites lie outside spatial_shape"):
         coarsen(outside, 2)
 

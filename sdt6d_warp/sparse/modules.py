@@ -104,7 +104,9 @@ class _SparseConvNd(SparseModule):
         else:
             indices, shape = kmap.out_indices, kmap.out_spatial_shape
             voxel_size, origin = _coarse_frame(x.voxel_size, x.origin, kmap)
-        return SparseTensor(features, indices, shape, x.batch_size, indice_dict, voxel_size, origin)
+        # the sites come from the checked input or from the map built over it
+        return SparseTensor(features, indices, shape, x.batch_size, indice_dict, voxel_size, origin,
+                            check_indices=False)
 
 
 def _coarse_frame(voxel_size, origin, kmap: KernelMap):

@@ -325,8 +325,9 @@ def voxelize(
     if not parts:
         parts.append(torch.ones((groups.count, 1), dtype=points.dtype, device=tdev))
     voxel_features = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
+    # sites computed on the grid sized to hold them: no index check needed
     tensor = SparseTensor(voxel_features, groups.coords, spatial_shape, batch_size,
-                          voxel_size=voxel_size, origin=origin_t)
+                          voxel_size=voxel_size, origin=origin_t, check_indices=False)
     return tensor, groups.group_of_row.long(), origin_t
 
 
@@ -403,7 +404,8 @@ def coarsen(x: SparseTensor, factor: int, reduce: str = "mean") -> tuple[SparseT
     features = _reduce_groups(x.features, groups, reduce, device)
     shape = [(s + factor - 1) // factor for s in x.spatial_shape]
     voxel_size = None if x.voxel_size is None else x.voxel_size * factor
-    coarse = SparseTensor(features, groups.coords, shape, x.batch_size, voxel_size=voxel_size, origin=x.origin)
+    coarse = SparseTensor(features, groups.coords, shape, x.batch_size, voxel_size=voxel_size, origin=x.origin,
+                          check_indices=False)  # the grouping checked the fine sites
     return coarse, groups.group_of_row.long()
 
 
@@ -502,7 +504,7 @@ def lift_features(fine: SparseTensor, coarse: SparseTensor, coarse_subset, facto
     selected, parent = lift(fine, coarse, coarse_subset, factor)
     features = torch.cat([fine.features[selected], coarse.features[parent].to(fine.features.dtype)], dim=1)
     lifted = SparseTensor(features, fine.indices[selected], fine.spatial_shape, fine.batch_size,
-                          voxel_size=fine.voxel_size, origin=fine.origin)
+                          voxel_size=fine.voxel_size, origin=fine.origin, check_indices=False)  # a subset of fine's
     return lifted, selected, parent
 
 
