@@ -10,7 +10,9 @@ import torch
 
 spconv = pytest.importorskip("spconv.pytorch")
 
-from sdt6d_warp.sparse import SparseConv3d, SparseInverseConv3d, SparseSequential, SparseTensor, SubMConv3d  # noqa: E402
+from sdt6d_warp import sparse  # noqa: E402
+from sdt6d_warp.sparse import (SparseConv3d, SparseInverseConv3d, SparseSequential, SparseTensor,  # noqa: E402
+                               SubMConv3d, load_spconv_state_dict, spconv_state_dict)
 
 TOL = 1e-5
 
@@ -136,8 +138,57 @@ def test_kernel1_follows_the_convolution_not_spconvs_reinterpretation(spconv_cpu
     torch.testing.assert_close(yb.features, features @ w.reshape(3, 5) + ours.bias.detach(), atol=TOL, rtol=TOL)
     # the documented conversion reproduces spconv's outputs with this engine
     converted = SubMConv3d(3, 5, 1)
-    with torch.no_grad():
-        converted.weight.copy_(w.reshape(3, 5).t().reshape(w.shape))
-        converted.bias.copy_(ours.bias)
+    load_spconv_state_dict(converted, theirs.state_dict())
     yc = converted(SparseTensor(features, indices, shape, batch))
     torch.testing.assert_close(yc.features, yb.features, atol=TOL, rtol=TOL)
+
+
+def _mixed_net(lib, bn_seed=None):
+    """3x3x3 and 1x1x1 layers of every kind spconv runs as a matrix product (SubM k=1, regular
+    k=1 s=1), between BatchNorm and a strided / inverse pair."""
+    net = lib.SparseSequential(
+        lib.SubMConv3d(4, 6, 3, indice_key="s1"), torch.nn.BatchNorm1d(6), torch.nn.ReLU(),
+        lib.SubMConv3d(6, 5, 1),
+        lib.SparseConv3d(5, 7, 1),
+        lib.SparseConv3d(7, 8, 3, 2, 1, indice_key="d1"), torch.nn.ReLU(),
+        lib.SparseInverseConv3d(8, 3, 3, indice_key="d1"),
+        lib.SubMConv3d(3, 2, 1, bias=False),
+    )
+    if bn_seed is not None:  # running statistics that matter in eval mode
+        g = torch.Generator().manual_seed(bn_seed)
+        net[1].running_mean.copy_(torch.randn(6, generator=g))
+        net[1].running_var.copy_(torch.rand(6, generator=g) + 0.5)
+    # BatchNorm in eval mode; the convs stay in training mode, since spconv's CPU build cannot
+    # fuse the bias as its inference path does ("cpu don't support act and bias")
+    net[1].eval()
+    return net
+
+
+def test_spconv_state_dict_loads_to_the_same_function(spconv_cpu):
+    features, indices, shape, batch = _scene(seed=11, channels=4)
+    theirs = _mixed_net(spconv_cpu, bn_seed=1)
+    with torch.no_grad():
+        yb = theirs(spconv_cpu.SparseConvTensor(features, indices, shape, batch))
+        ours = _mixed_net(sparse)
+        load_spconv_state_dict(ours, theirs.state_dict())
+        ya = ours(SparseTensor(features, indices, shape, batch))
+        _assert_same_sites(ya, yb)
+        # the trap the conversion removes: loaded as-is, the 1x1 layers compute another function
+        plain = _mixed_net(sparse)
+        plain.load_state_dict(theirs.state_dict(), strict=True)
+        yp = plain(SparseTensor(features, indices, shape, batch))
+        _, fp = _sorted(yp.indices, yp.features)
+        _, fb = _sorted(yb.indices, yb.features)
+        assert (fp - fb).abs().max() > 1e-2
+        # and back: this engine's weights, exported, compute the same in spconv
+        mine = _mixed_net(sparse, bn_seed=2)
+        ym = mine(SparseTensor(features, indices, shape, batch))
+        exported = _mixed_net(spconv_cpu)
+        exported.load_state_dict(spconv_state_dict(mine), strict=True)
+        ye = exported(spconv_cpu.SparseConvTensor(features, indices, shape, batch))
+        _assert_same_sites(ym, ye)
+        # 3x3x3 weights and everything else pass through unchanged
+        converted = spconv_state_dict(mine)
+        for key, value in mine.state_dict().items():
+            if key not in ("3.weight", "4.weight", "8.weight"):
+                assert torch.equal(converted[key], value), key

@@ -5,6 +5,7 @@ Layers follow torchsparse's layering and spconv's API:
   kernel_map.py  submanifold / strided / inverse kernel maps over the Warp voxel hash table
   functional.py  sparse convolution as torch.autograd.Function (hand-written backward)
   modules.py     SubMConv3d, SparseConv3d, SparseInverseConv3d, SparseSequential (KRSC weights)
+  spconv_weights.py  load_spconv_state_dict / spconv_state_dict (spconv's 1x1 weight reading)
   ops.py         voxelize, coarsen, lift, window partitioning for attention
   nearest_surface (from sdt6d_warp.nearest) the batched nearest-model-point query for targets
 The Warp kernels behind them are sdt6d_warp.kernels.<op>. Names are imported lazily so that
@@ -18,6 +19,8 @@ _EXPORTS = {
     "SparseConv3d": ".modules",
     "SparseInverseConv3d": ".modules",
     "SparseSequential": ".modules",
+    "load_spconv_state_dict": ".spconv_weights",
+    "spconv_state_dict": ".spconv_weights",
     "voxelize": ".ops",
     "coarsen": ".ops",
     "lift": ".ops",

@@ -3,7 +3,9 @@
 SubMConv3d, SparseConv3d and SparseInverseConv3d take spconv's arguments (in_channels,
 out_channels, kernel_size, stride, padding, dilation, groups, bias, indice_key) and hold spconv's
 parameters: `weight` in the KRSC layout [Cout, kD, kH, kW, Cin] and `bias` (Cout,), initialised
-as spconv does, so a spconv state_dict loads with load_state_dict(strict=True). spconv's
+as spconv does, so a spconv state_dict loads with load_state_dict(strict=True). To compute what
+the spconv model computed, load it with spconv_weights.load_spconv_state_dict(): spconv reads
+the weight of a one-voxel kernel as a (Cin, Cout) matrix, which that function converts. spconv's
 `algo` (ConvAlgo) is replaced by this engine's algorithm name (see functional.ALGORITHMS).
 
 Kernel maps travel on SparseTensor.indice_dict under `indice_key`, as in spconv: a layer's output
