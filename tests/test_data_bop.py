@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from sdt6d_warp.data.bop import BopDataset, BopFormatError
+from sdt6d_warp.data.bop import BopDataset, BopFormatError, default_reference_sensor
 from sdt6d_warp.data.sample import depth_from_bop, depth_to_bop, mm_to_m, pose_from_bop, pose_to_bop
 
 
@@ -24,13 +24,17 @@ def _T(R, t_mm):
 
 SENSORS = {"photoneo": dict(size=(40, 30), scale=0.1), "cam1": dict(size=(64, 48), scale=1.0)}
 W2C_MM = {"photoneo": _T(_rot([1, 0, 0], np.pi), [10.0, -20.0, 900.0]),
-          "cam1": _T(_rot([1, 0.2, 0], 2.5), [-50.0, 30.0, 800.0])}
+          "cam1": _T(_rot([1, 0.2, 0], 2.5), [-50.0, 30.0, 800.0]),
+          "cam2": _T(_rot([0.3, 1, 0], 2.8), [60.0, 10.0, 850.0]),
+          "cam3": _T(_rot([1, -0.4, 0.1], 2.7), [5.0, 70.0, 780.0])}
+# all four of IPD's sensor names (cam1 sorts before photoneo)
+IPD_SENSORS = {**SENSORS, "cam2": dict(size=(48, 36), scale=1.0), "cam3": dict(size=(32, 24), scale=1.0)}
 M2W_MM = [(4, _T(_rot([0, 0, 1], 0.4), [12.0, -8.0, 30.0])), (18, _T(_rot([1, 1, 0], 1.1), [-40.0, 25.0, 5.0]))]
 
 
-def write_ipd_style(root, targets=None, drop=None):
+def write_ipd_style(root, targets=None, drop=None, sensors=SENSORS):
     scene = root / "test" / "000003"
-    for s, spec in SENSORS.items():
+    for s, spec in sensors.items():
         (scene / f"depth_{s}").mkdir(parents=True, exist_ok=True)
         (scene / f"mask_visib_{s}").mkdir(parents=True, exist_ok=True)
         w, h = spec["size"]
@@ -143,3 +147,40 @@ def test_errors_name_the_file(tmp_path):
         BopDataset(tmp_path)[1]
     with pytest.raises(BopFormatError, match="split folder not found"):
         BopDataset(tmp_path, split="val")
+
+
+def test_ipd_reference_defaults_to_the_toolkits_eval_sensor(tmp_path):
+    # bop_toolkit scores IPD in the photoneo frame (dataset_params: eval_sensor 'photoneo'),
+    # although cam1, cam2, cam3 sort before it; the folder is not named 'ipd' here, so the
+    # dataset is known by its sensor names
+    write_ipd_style(tmp_path, sensors=IPD_SENSORS)
+    s = BopDataset(tmp_path)[0]
+    assert s.sensors == ["cam1", "cam2", "cam3", "photoneo"] and s.reference_view == 3
+    for i, (_, M) in enumerate(M2W_MM):
+        want = W2C_MM["photoneo"] @ M
+        np.testing.assert_allclose(s.poses_m2c()[i][:3, :3], want[:3, :3], atol=1e-12)
+        np.testing.assert_allclose(s.poses_m2c()[i][:3, 3], want[:3, 3] / 1000, atol=1e-12)
+    # reference_sensor= still overrides
+    other = BopDataset(tmp_path, reference_sensor="cam2")[0]
+    assert other.reference_view == 1
+    for oid, M in M2W_MM:  # GT in cam2's list order (the fixture reverses it for the cams)
+        i = list(other.obj_ids).index(oid)
+        np.testing.assert_allclose(other.poses_m2c()[i][:3, 3], (W2C_MM["cam2"] @ M)[:3, 3] / 1000, atol=1e-12)
+    # scoring opens the same reference
+    from sdt6d_warp.metrics.bop_eval import open_for_scoring
+    assert open_for_scoring(tmp_path).reference_sensor == "photoneo"
+
+
+def test_default_reference_sensor_by_folder_and_sensor_names():
+    # the toolkit's eval sensors: ipd -> photoneo, xyzibd -> xyz, itoddmv -> 3dlong
+    assert default_reference_sensor(["cam1", "cam2", "cam3", "photoneo"]) == "photoneo"
+    assert default_reference_sensor(["photoneo", "realsense", "xyz"]) == "xyz"
+    assert default_reference_sensor(["cam0", "cam1", "cam2", "3dlong"]) == "3dlong"
+    assert default_reference_sensor(["photoneo", "xyz"], "xyzibd") == "xyz"
+    assert default_reference_sensor(["3dlong", "cam1"], "itodd_mv") == "3dlong"
+    # a sensor no known dataset has, or an unknown dataset: the first sorted
+    assert default_reference_sensor(["cam1", "photoneo", "zed"]) == "cam1"
+    assert default_reference_sensor(["b", "a"], "mydata") == "a"
+    assert default_reference_sensor([""]) == ""
+    with pytest.raises(ValueError, match="sensors"):
+        default_reference_sensor([])

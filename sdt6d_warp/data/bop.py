@@ -15,9 +15,12 @@ Each item is a `MultiViewSample` for one (scene, image group):
     entries repeated per object collapse to one group), otherwise from images with the same
     im_id across sensors, otherwise from `grouping`: an int k (consecutive images of each
     sensor in groups of k) or a callable(scene_id, {sensor: [im_ids]}) -> [[(sensor, im_id)]].
-  * GT poses are taken from the reference view (`reference_sensor`, default the first sensor in
-    sorted order, e.g. 'photoneo' for IPD) and moved to the world by its extrinsics; other views'
-    GT entries are matched to them by obj_id and world position for their visib_fract.
+  * GT poses are taken from the reference view and moved to the world by its extrinsics; other
+    views' GT entries are matched to them by obj_id and world position for their visib_fract.
+    The reference is `reference_sensor` when given, else the sensor the BOP toolkit scores the
+    dataset in (its `eval_sensor`: IPD photoneo, XYZ-IBD xyz, ITODD-MV 3dlong), the dataset
+    known by its folder name or else by its sensor names; for any other dataset the first
+    sensor in sorted order.
   * All millimetres become metres in sample.py's conversion functions and nowhere else.
 
 Bad data raises `BopFormatError` naming the file and what was expected.
@@ -38,6 +41,32 @@ TARGETS_MULTIVIEW = "test_targets_multiview_bop25.json"
 
 class BopFormatError(ValueError):
     """A BOP file is missing, malformed or inconsistent; the message names the file."""
+
+
+# The BOP toolkit's eval_sensor per multi-sensor dataset (bop_toolkit_lib/dataset_params.py,
+# get_split_params) with the dataset's sensor names, by which a folder of another name is known.
+EVAL_SENSORS = {
+    "ipd": ("photoneo", frozenset({"photoneo", "cam1", "cam2", "cam3"})),
+    "xyzibd": ("xyz", frozenset({"photoneo", "xyz", "realsense"})),
+    "itoddmv": ("3dlong", frozenset({"3dlong", "cam0", "cam1", "cam2"})),
+}
+
+
+def default_reference_sensor(sensors: Sequence[str], dataset_name: Optional[str] = None) -> str:
+    """The sensor poses are scored in when none is named: the toolkit's eval sensor of the
+    dataset (known by `dataset_name`, e.g. the root folder's name, or else as the one known
+    dataset whose sensors include all of `sensors` and its eval sensor), else the first of
+    `sensors` in sorted order."""
+    present = set(sensors)
+    if not present:
+        raise ValueError("sensors: expected at least one sensor name")
+    name = (dataset_name or "").lower().replace("_", "").replace("-", "")
+    if name in EVAL_SENSORS and EVAL_SENSORS[name][0] in present:
+        return EVAL_SENSORS[name][0]
+    fits = {ev for ev, names in EVAL_SENSORS.values() if ev in present and present <= names}
+    if len(fits) == 1:
+        return fits.pop()
+    return sorted(present)[0]
 
 
 def load_json(path: Path):
@@ -121,7 +150,9 @@ class BopDataset:
     root: dataset folder (with models/ and the split folder).
     split: split folder name ('test', 'val', 'train_pbr', ...).
     sensors: sensor names to use (default: all found in each scene; '' = plain names).
-    reference_sensor: the view whose frame poses are scored in (default: first sensor sorted).
+    reference_sensor: the view whose frame poses are scored in (default: the BOP toolkit's eval
+        sensor of a known dataset, e.g. 'photoneo' for IPD, else the first sensor sorted; see
+        default_reference_sensor).
     grouping: None (targets file, else same im_id), 'im_id', 'targets', an int, or a callable.
     load_masks: read mask_visib into instance masks when present.
     """
@@ -245,6 +276,11 @@ class BopDataset:
             raise BopFormatError(f"{path}: no target refers to an image of the scenes in {self.split_dir}")
         return groups
 
+    def default_reference(self, sensors: Sequence[str]) -> str:
+        """The reference sensor of a group of `sensors` when none was named (the dataset is
+        known by this root folder's name or by the sensor names)."""
+        return default_reference_sensor(sensors, self.root.name)
+
     # --- models ------------------------------------------------------------------------------
 
     @property
@@ -284,7 +320,7 @@ class BopDataset:
         scene = self._scene(sid)
         d = self.scene_dirs[sid]
         sensors = [s for s, _ in views]
-        ref_name = self.reference_sensor if self.reference_sensor is not None else sorted(set(sensors))[0]
+        ref_name = self.reference_sensor if self.reference_sensor is not None else self.default_reference(sensors)
         if ref_name not in sensors:
             raise BopFormatError(f"{d}: reference sensor {ref_name!r} not among the group's views {views}")
         ref = sensors.index(ref_name)

@@ -9,7 +9,7 @@ to `bop_ap.evaluate_bop24`.
   evaluate_results_csv(root, csv) read a BOP CSV and return evaluate_bop24's scores dict
 
 Estimates are scored in the reference camera of each group (BopDataset.reference_sensor, by
-default the first sensor in sorted order, e.g. IPD's photoneo), so `im_id` in the CSV is the
+default the BOP toolkit's eval sensor, e.g. IPD's photoneo), so `im_id` in the CSV is the
 reference sensor's image id, and R, t are model -> reference camera (BOP cam_R_m2c / cam_t_m2c).
 
 Units: the loader returns metres and the CSV reader converts the files' millimetres to metres
@@ -99,15 +99,16 @@ def bop24_inputs(dataset: BopDataset, max_sym_disc_step: float = 0.01) -> tuple[
 def open_for_scoring(dataset_root, split: str = "test", sensor: Optional[str] = None,
                      scene_ids: Optional[Sequence[int]] = None) -> BopDataset:
     """A BopDataset that reads only the reference sensor's files (depth for the image width, no
-    masks). `sensor` None: the loader's default reference, the first sensor in sorted order,
-    which must then be the same in every scene."""
+    masks). `sensor` None: the loader's default reference (BopDataset.default_reference: the BOP
+    toolkit's eval sensor of a known dataset, else the first sensor sorted), which must then be
+    the same in every scene."""
     if sensor is None:
         probe = BopDataset(dataset_root, split=split, load_masks=False, scene_ids=scene_ids)
-        firsts = {sid: probe.scene_sensors(sid)[0] for sid in probe.scene_dirs}
-        if len(set(firsts.values())) != 1:
-            raise BopFormatError(f"{probe.split_dir}: scenes have different first sensors {sorted(set(firsts.values()))}; "
-                                 f"name the reference sensor")
-        sensor = next(iter(firsts.values()))
+        refs = {sid: probe.default_reference(probe.scene_sensors(sid)) for sid in probe.scene_dirs}
+        if len(set(refs.values())) != 1:
+            raise BopFormatError(f"{probe.split_dir}: scenes have different default reference sensors "
+                                 f"{sorted(set(refs.values()))}; name the reference sensor")
+        sensor = next(iter(refs.values()))
     return BopDataset(dataset_root, split=split, sensors=[sensor], reference_sensor=sensor, load_masks=False,
                       scene_ids=scene_ids)
 
@@ -117,7 +118,7 @@ def evaluate_results_csv(dataset_root: str | os.PathLike, results_csv: str | os.
                          scene_ids: Optional[Sequence[int]] = None, device=None, **evaluate_kwargs) -> dict:
     """BOP24 scores (evaluate_bop24's dict) of a BOP CSV of estimates in the reference camera.
 
-    sensor: the reference sensor scored (default the first in sorted order); exclude_obj_ids:
+    sensor: the reference sensor scored (default as open_for_scoring); exclude_obj_ids:
     objects reported but left out of the means (18 for IPD in the SDT-6D paper); further keyword
     arguments go to evaluate_bop24. The dict also names the dataset, split, sensor and results.
     """

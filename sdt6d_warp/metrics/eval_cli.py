@@ -19,7 +19,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--results", required=True, help="BOP CSV of estimates (scene_id,im_id,obj_id,score,R,t,time)")
     parser.add_argument("--split", default="test", help="split folder (default test)")
     parser.add_argument("--sensor", default=None,
-                        help="reference sensor the estimates are in (default: the first sensor in sorted order)")
+                        help="reference sensor the estimates are in (default: the BOP toolkit's eval sensor "
+                             "of a known dataset, e.g. photoneo for IPD, else the first sensor in sorted order)")
     parser.add_argument("--exclude", type=int, nargs="*", default=[], metavar="OBJ_ID",
                         help="object ids reported but left out of the means (the SDT-6D paper excludes 18 on IPD)")
     parser.add_argument("--out", default=None, help="scores JSON (default <results stem>_scores.json beside the results)")
