@@ -101,7 +101,10 @@ def to_warp(x: Any, dtype: Any, device: str, name: str, shape: tuple | None = No
 
     Zero-copy for torch tensors and Warp arrays already on `device` with the right dtype;
     numpy arrays are copied to CUDA when `device` is a GPU. `shape` checks dimensions, with
-    None entries matching anything. The error names the argument.
+    None entries matching anything. An integer `dtype` takes integer (or bool) input only, and a
+    cast to a narrower integer type first checks that every value fits (one min/max; a device
+    sync for a CUDA tensor), so that ids and coordinates are never truncated or wrapped. The
+    error names the argument.
     """
     init_warp()
     if shape is not None:
@@ -113,6 +116,8 @@ def to_warp(x: Any, dtype: Any, device: str, name: str, shape: tuple | None = No
     np_scalar = wp.dtype_to_numpy(scalar)
     if is_torch(x):
         t = x.detach()
+        if t.dtype != _torch_dtype(np_scalar):
+            check_integer_cast(t, np_scalar, name)
         if device_of(t) != device:
             t = t.to(_torch_device(device))
         if t.dtype != _torch_dtype(np_scalar):
@@ -123,13 +128,41 @@ def to_warp(x: Any, dtype: Any, device: str, name: str, shape: tuple | None = No
         if x.dtype == dtype and str(x.device) == device and x.is_contiguous:
             return x
         x = x.numpy()
-    a = np.ascontiguousarray(np.asarray(x), dtype=np_scalar)
+    a = np.asarray(x)
+    if a.dtype != np_scalar:
+        check_integer_cast(a, np_scalar, name)
+    a = np.ascontiguousarray(a, dtype=np_scalar)
     if dtype is not scalar:
         length = dtype._length_
         if a.ndim == 0 or a.shape[-1] != length:
             raise ValueError(f"{name} must end in a dimension of {length}, got shape {a.shape}")
         return wp.array(a, dtype=dtype, device=device)
     return wp.array(a, dtype=dtype, device=device)
+
+
+def check_integer_cast(x: Any, target: Any, name: str) -> None:
+    """Raise ValueError unless casting the numpy array or torch tensor `x` to the numpy integer
+    dtype `target` keeps every value: floats are refused outright (ids and coordinates must be
+    integers, not values that happen to round), integers must lie in the target's range.
+    Nothing is checked when `target` is not an integer type."""
+    target = np.dtype(target)
+    if target.kind not in "iu":
+        return
+    if is_torch(x):
+        if x.is_floating_point() or x.is_complex():
+            raise ValueError(f"{name} must hold integers, got a tensor of {x.dtype}")
+        source, count = np.dtype(str(x.dtype).replace("torch.", "")), x.numel()
+    else:
+        x = np.asarray(x)
+        source, count = x.dtype, x.size
+        if source.kind not in "biu":
+            raise ValueError(f"{name} must hold integers, got an array of {source}")
+    if count == 0 or source.kind == "b" or np.can_cast(source, target, "safe"):
+        return
+    lo, hi = int(x.min()), int(x.max())
+    info = np.iinfo(target)
+    if lo < info.min or hi > info.max:
+        raise ValueError(f"{name}: values must lie in {info.min}..{info.max} ({target.name}), got {lo}..{hi}")
 
 
 def _torch_dtype(np_dtype: Any):

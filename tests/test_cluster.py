@@ -116,10 +116,28 @@ def test_bad_arguments():
         dbscan(pts, 0.1, 2, batch=np.zeros(3, np.int32))
     with pytest.raises(ValueError, match="batch"):
         dbscan(pts, 0.1, 2, batch=np.full(4, 5000, np.int32))
+    # float ids would be truncated (0.2, 0.9 -> 0; 1.7 -> 1), int64 ids past int32 wrapped
+    with pytest.raises(ValueError, match="batch must hold integers"):
+        dbscan(pts, 0.1, 2, batch=[0.2, 0.9, 1.7, 0])
+    with pytest.raises(ValueError, match="batch must hold integers"):
+        dbscan(torch.zeros(4, 3), 0.1, 2, batch=torch.tensor([0.0, 1.0, 1.0, 0.0]))
+    with pytest.raises(ValueError, match=r"batch: values must lie in .*got 0\.\.4294967297"):
+        dbscan(pts, 0.1, 2, batch=np.array([0, 2**32 + 1, 1, 0], np.int64))
     bad = pts.copy()
     bad[2, 0] = np.inf
     with pytest.raises(ValueError, match="non-finite"):
         dbscan(bad, 0.1, 2)
+
+
+def test_int64_batch_ids_match_sklearn_per_batch(device):
+    rng = np.random.default_rng(11)
+    a, b = blobs(1500, rng), blobs(1500, rng) + 5.0
+    tdev = "cpu" if device == "cpu" else "cuda:0"
+    batch = torch.tensor(np.r_[np.zeros(1500), np.ones(1500)].astype(np.int64), device=tdev)
+    labels = dbscan(torch.tensor(np.concatenate([a, b]), device=tdev), 0.05, 8, batch=batch).cpu().numpy()
+    ref_a, _, _ = assert_matches_sklearn(a, labels[:1500], 0.05, 8)
+    k = ref_a.labels_.max() + 1
+    assert_matches_sklearn(b, np.where(labels[1500:] >= 0, labels[1500:] - k, -1), 0.05, 8)
 
 
 def test_repeatable(device):

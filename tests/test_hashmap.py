@@ -1,6 +1,7 @@
 """VoxelHashTable against a Python dict on random keys, on every device."""
 import numpy as np
 import pytest
+import torch
 
 from sdt6d_warp.hashmap import HashTableFullError, VoxelHashTable
 
@@ -65,3 +66,23 @@ def test_torch_in_torch_out(device):
     assert idx[0] == idx[1] and idx[0] != idx[2]
     miss = table.lookup(torch.tensor([[2, 0, 0, 0]], dtype=torch.int32, device=device))
     assert miss.item() == -1
+
+
+def test_integer_inputs_are_never_truncated(device):
+    # int64 2**32 + 5 would wrap to 5 in an int32 cast; a float coordinate would round
+    table = VoxelHashTable(8, device=device)
+    tdev = "cpu" if device == "cpu" else "cuda:0"
+    for coords in (np.array([[0, 1, 2, 2**32 + 5]], np.int64), torch.tensor([[0, 1, 2, 2**32 + 5]], device=tdev),
+                   np.array([[0, 1, 2, -2**31 - 1]], np.int64)):
+        with pytest.raises(ValueError, match=r"coords: values must lie in -2147483648\.\.2147483647 \(int32\)"):
+            table.insert(coords)
+    for coords in (np.array([[0, 1, 2, 3.0]]), [[0, 1, 2, 3.5]], torch.tensor([[0.0, 1.0, 2.0, 3.0]], device=tdev)):
+        with pytest.raises(ValueError, match="coords must hold integers"):
+            table.insert(coords)
+    assert len(table) == 0  # nothing was stored
+    # in-range int64 (numpy, torch, a list) is accepted and means what it says
+    coords = np.array([[0, 5, -7, 9], [1, -131072, 0, 131071]], np.int64)
+    idx = table.insert(coords)
+    np.testing.assert_array_equal(table.coords()[idx], coords)
+    np.testing.assert_array_equal(table.lookup(torch.tensor(coords, device=tdev)).cpu().numpy(), idx)
+    assert table.lookup([[0, 5, -7, 9], [0, 5, -7, 8]]).tolist() == [idx[0], -1]

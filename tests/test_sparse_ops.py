@@ -229,6 +229,9 @@ def test_voxelize_rejects_bad_input(device):
         voxelize(torch.tensor([[-0.5, 0.0, 0.0]], device=device), None, 0.1, origin=[0.0, 0.0, 0.0])
     with pytest.raises(ValueError, match="batch: 1 ids"):
         voxelize(good, None, 0.1, batch=torch.tensor([0, 1, 2, 0], device=device), batch_size=2)
+    # 2**32 + 1 would wrap to the valid id 1 in an int32 cast
+    with pytest.raises(ValueError, match=r"batch: values must lie in .*got 0\.\.4294967297"):
+        voxelize(good, None, 0.1, batch=torch.tensor([0, 2**32 + 1, 1, 0], device=device), batch_size=2)
     with pytest.raises(ValueError, match="voxels of"):
         voxelize(torch.tensor([[0.0, 0, 0], [200.0, 0, 0]], device=device), None, 0.001)
     with pytest.raises(ValueError, match="origin must have shape"):

@@ -281,6 +281,7 @@ def voxelize(
             raise ValueError(f"batch on {batch.device} but points on {tdev}")
         if batch_size is None:
             batch_size = int(batch.max().item()) + 1 if n else 1
+        _arrays.check_integer_cast(batch, np.int32, "batch")  # no wrap-around into a valid id
         batch_ids = batch.to(torch.int32)
     batch_size = int(batch_size)
     if not 1 <= batch_size <= MAX_BATCH + 1:
