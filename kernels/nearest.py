@@ -472,6 +472,14 @@ def int_range_kernel(values: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.in
 
 
 @wp.kernel
+def count_non_finite_kernel(points: wp.array(dtype=wp.vec3), out: wp.array(dtype=wp.int32)):
+    """out[0] += 1 for every point with a NaN or infinite coordinate."""
+    i = wp.tid()
+    if not wp.isfinite(points[i]):
+        wp.atomic_add(out, 0, 1)
+
+
+@wp.kernel
 def scan_total_kernel(counts: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32), out: wp.array(dtype=wp.int32), slot: int):
     """out[slot] = total of an exclusive scan (last offset + last count)."""
     n = counts.shape[0]

@@ -13,7 +13,8 @@ far. SDT-6D needs this for its targets: the RoI heatmap target exp(-d^2 / sigma_
 per-voxel object assignment of the pose head's votes (paper Sec. 3.4, 3.6). Such targets are
 only non-zero near a surface, so the query takes `max_distance`: points farther than that are
 not searched for, and a query with nothing within max_distance (inclusive) gets index -1,
-instance -1 and distance inf. A bounded radius is also what keeps the query fast: the search
+instance -1 and distance inf. Queries must be finite (a NaN query raises, as a NaN model point
+does). A bounded radius is also what keeps the query fast: the search
 stops at the radius instead of crossing the scene. Poses are model -> world (rigid).
 
 Arrays in follow sdt6d_warp._arrays (numpy, Warp or torch; the device follows the inputs) and
@@ -142,6 +143,7 @@ class PointGridIndex:
         (index into the indexed points or -1, distance or inf), as the kind of `queries`."""
         kind = _arrays.array_kind(queries)
         q = as_points(queries, self.device, "queries")
+        check_finite_points(q, "queries", self.device)
         qg = _arrays.to_warp(query_group, wp.int32, self.device, "query_group", shape=(q.shape[0],))
         check_int_range(qg, 0, self.num_groups - 1, "query_group", self.device)
         max_d2 = _max_d2(max_distance)
@@ -175,6 +177,18 @@ def as_points(x: Any, device: str, name: str, count: int | None = None) -> wp.ar
             raise ValueError(f"{name} must hold {count} points, got {x.shape[0]}")
         return _arrays.to_warp(x, wp.vec3, device, name)
     return _arrays.to_warp(x, wp.vec3, device, name, shape=(count, 3))
+
+
+def check_finite_points(points: wp.array, name: str, device: str) -> None:
+    """Raise ValueError when a point has a NaN or infinite coordinate (one host read): a NaN
+    query would otherwise come back as 'nothing within max_distance', a wrong answer that
+    looks like a right one."""
+    if points.shape[0]:
+        count = wp.zeros(1, dtype=wp.int32, device=device)
+        wp.launch(K.count_non_finite_kernel, dim=points.shape[0], inputs=[points], outputs=[count], device=device)
+        bad = int(count.numpy()[0])
+        if bad:
+            raise ValueError(f"{name}: {bad} points with non-finite coordinates")
 
 
 def _max_d2(max_distance: float) -> float:
@@ -284,6 +298,7 @@ def nearest_surface(
         query_points, model_points, model_batch, poses, instance_model, query_batch, instance_sample,
         name="nearest_surface inputs"))
     q = as_points(query_points, device, "query_points")
+    check_finite_points(q, "query_points", device)
     n = q.shape[0]
     T = rigid_poses(poses, "poses")
     B = T.shape[0]

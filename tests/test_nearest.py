@@ -220,6 +220,26 @@ def test_nearest_surface_rejects_bad_input():
         nearest_surface(q, model, mb, np.eye(4)[None], max_distance=-1.0)
 
 
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_queries_raise(device, bad):
+    # a NaN query used to come back as 'no surface' (-1, inf), which a finite query far from
+    # every surface also gets; it is an input error, as a non-finite model point is
+    model = _sphere_shell(50, 0.02, np.random.default_rng(3))
+    queries = np.zeros((3, 3), np.float32)
+    queries[1, 2] = bad
+    tdev = "cpu" if device == "cpu" else "cuda:0"
+    with pytest.raises(ValueError, match="query_points: 1 points with non-finite coordinates"):
+        nearest_surface(torch.as_tensor(queries, device=tdev), torch.as_tensor(model, device=tdev),
+                        torch.zeros(50, dtype=torch.int32, device=tdev), torch.eye(4, device=tdev)[None],
+                        max_distance=0.05)
+    index = PointGridIndex(wp.array(model, dtype=wp.vec3, device=device), wp.zeros(50, dtype=wp.int32, device=device), 1)
+    with pytest.raises(ValueError, match="queries: 1 points with non-finite coordinates"):
+        index.query(wp.array(queries, dtype=wp.vec3, device=device), wp.zeros(3, dtype=wp.int32, device=device))
+    # the finite rows alone are answered: the origin is 0.02 from every shell point
+    _, _, dist = nearest_surface(queries[[0, 2]], model, np.zeros(50, np.int32), np.eye(4)[None])
+    np.testing.assert_allclose(dist, [0.02, 0.02], rtol=1e-5)
+
+
 def test_nearest_surface_same_on_cpu_and_cuda(cuda_device):
     rng = np.random.default_rng(12)
     model_points, model_batch, poses, instance_model, instance_sample = _posed_scene(rng)
