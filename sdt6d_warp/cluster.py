@@ -27,11 +27,14 @@ import numpy as np
 import warp as wp
 
 from . import _arrays
-from .hashmap import VoxelHashTable
+from .hashmap import COORD_MAX, MAX_BATCH, VoxelHashTable
 from .kernels import dbscan as K
 from .nearest import as_points
 
 _INT_MAX = 2**31 - 1
+# the neighbour search looks this many cells beyond a point's cell (kernels/dbscan.py), and those
+# cells must still pack into a hash key; cells count from the points' lower bound, so from 0
+_SEARCH_CELLS = 2
 # A cell's diagonal must not exceed eps, with room for float32 rounding of the cell assignment.
 _CELL_SHRINK = 1.0 - 1e-4
 
@@ -80,7 +83,7 @@ def dbscan(points: Any, eps: float, min_samples: int, batch: Any = None) -> Any:
         if bad_range:
             raise ValueError(
                 f"points/batch: {bad_range} points outside the range DBSCAN can index (batch ids "
-                f"0..1023, extent up to {131069 * side:.4g} per axis for eps={eps:g})"
+                f"0..{MAX_BATCH}, extent up to {(COORD_MAX - _SEARCH_CELLS) * side:.4g} per axis for eps={eps:g})"
             )
         if num_cells * 125 >= 2**31:
             raise ValueError(f"points: {num_cells} occupied cells exceed what one DBSCAN launch can index")

@@ -18,9 +18,12 @@ import warp as wp
 from . import _arrays
 from .kernels import hashmap as K
 
-COORD_MIN = -(1 << 17)
-COORD_MAX = (1 << 17) - 1
-MAX_BATCH = 1023
+# The one statement of the packable key range (from the key layout in kernels/hashmap.py):
+# every structure keyed by the table (TSDF blocks, sparse sites, voxelizer sites, DBSCAN cells)
+# checks its coordinates against these.
+COORD_MIN = -int(K.COORD_OFFSET)
+COORD_MAX = int(K.COORD_OFFSET) - 1
+MAX_BATCH = int(K.BATCH_LIMIT) - 1
 
 
 class HashTableFullError(RuntimeError):

@@ -49,7 +49,8 @@ import warp as wp
 
 from . import _arrays
 from .kernels import icp as K
-from .nearest import PointGridIndex, as_points, index_models, rigid_poses
+from .nearest import PointGridIndex, as_points, index_models
+from .rigid import check_rigid
 
 _METHODS = ("point_to_point", "point_to_plane")
 _DIRECTIONS = ("scene_to_model", "model_to_scene")
@@ -106,7 +107,7 @@ def batched_icp(
     device = _arrays.normalize_device(_arrays.common_device(
         scene_points, scene_batch, model_points, model_batch, T_init, instance_model, model_normals,
         scene_normals, name="batched_icp inputs"))
-    T = rigid_poses(T_init, "T_init")
+    T = check_rigid(T_init, "T_init", stack=True)
     B = T.shape[0]
     model_index, inst_model = index_models(model_points, model_batch, instance_model, B, device)
     sb = _arrays.to_warp(scene_batch, wp.int32, device, "scene_batch")

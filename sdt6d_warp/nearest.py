@@ -30,6 +30,7 @@ import warp as wp
 
 from . import _arrays
 from .kernels import nearest as K
+from .rigid import check_rigid
 
 _INT_MAX = 2**31 - 1
 
@@ -220,26 +221,6 @@ def check_int_range(values: wp.array, lo: int, hi: int, name: str, device: str) 
             raise ValueError(f"{name} must lie in {lo}..{hi}, got values in {vmin}..{vmax}")
 
 
-def rigid_poses(poses: Any, name: str, count: int | None = None, atol: float = 1e-4) -> np.ndarray:
-    """Validate (B, 4, 4) rigid transforms on the host; returns them as float64 numpy."""
-    T = np.asarray(_arrays.to_numpy(poses), dtype=np.float64)
-    if T.ndim != 3 or T.shape[1:] != (4, 4) or (count is not None and T.shape[0] != count):
-        want = f"({count if count is not None else 'B'}, 4, 4)"
-        raise ValueError(f"{name} must have shape {want}, got {T.shape}")
-    if not np.isfinite(T).all():
-        raise ValueError(f"{name} contains non-finite values")
-    R = T[:, :3, :3]
-    err_orth = np.abs(np.einsum("bji,bjk->bik", R, R) - np.eye(3)).max(initial=0.0)
-    err_row = np.abs(T[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(initial=0.0)
-    det_ok = (np.linalg.det(R) > 0).all() if len(T) else True
-    if err_orth > atol or err_row > atol or not det_ok:
-        raise ValueError(
-            f"{name} must be rigid transforms (orthonormal rotation with det +1, last row 0 0 0 1); "
-            f"worst |R^T R - I| = {err_orth:.2e}, worst last-row error = {err_row:.2e}"
-        )
-    return T
-
-
 def index_models(model_points: Any, model_batch: Any, instance_model: Any, num_instances: int, device: str,
                  model_index: PointGridIndex | None = None) -> tuple[PointGridIndex, np.ndarray]:
     """Index the model clouds (group = model id; model ids 0..max(model_batch)) unless a
@@ -300,7 +281,7 @@ def nearest_surface(
     q = as_points(query_points, device, "query_points")
     check_finite_points(q, "query_points", device)
     n = q.shape[0]
-    T = rigid_poses(poses, "poses")
+    T = check_rigid(poses, "poses", stack=True)
     B = T.shape[0]
     model_index, inst_model = index_models(model_points, model_batch, instance_model, B, device, model_index)
     # instances grouped by sample, ascending within a sample (tie order)

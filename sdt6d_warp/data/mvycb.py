@@ -27,6 +27,7 @@ from typing import Optional, Sequence
 
 import numpy as np
 
+from ..rigid import check_rigid
 from .sample import MultiViewSample
 
 FOCAL = 497.77777777777777
@@ -59,10 +60,9 @@ def depth_from_symmovcam(raw: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 
 def _check_rigid(T, where):
-    R = T[:3, :3]
-    if not np.allclose(R @ R.T, np.eye(3), atol=1e-4) or np.linalg.det(R) < 0:
-        raise MvYcbFormatError(f"{where}: not a proper rotation after the SymMovCam axis convention (det {np.linalg.det(R):.3f})")
-    return T
+    # a pose that is no rigid transform after the Blender -> OpenCV axis change means the file
+    # does not follow the SymMovCam convention
+    return check_rigid(T, f"{where} (after the SymMovCam axis convention)", error=MvYcbFormatError)
 
 
 def cam_w2c_from_yaml(cam) -> np.ndarray:

@@ -41,12 +41,12 @@ import torch
 import warp as wp
 
 from .. import _arrays
-from ..hashmap import MAX_BATCH, VoxelHashTable
+from ..hashmap import COORD_MAX, MAX_BATCH, VoxelHashTable
 from ..kernels import sparse_ops as K
 from ..kernels import voxelize as VK
 from .tensor import SparseTensor
 
-SITE_MAX = (1 << 17) - 1
+SITE_MAX = COORD_MAX  # largest site per axis: the hash key range (kernels/voxelize.py checks it)
 VOXEL_REDUCTIONS = ("mean", "max", "first")
 POOL_REDUCTIONS = ("mean", "max")
 
