@@ -281,7 +281,7 @@ def run(args: argparse.Namespace) -> int:
     step("ray-cast depth", t0)
 
     volume = SparseTSDF(args.voxel_size, block_resolution=8, trunc_voxels=args.trunc / args.voxel_size, activation="band",
-                        max_blocks=_max_blocks_for(args.voxel_size), device=device)
+                        initial_blocks=_blocks_for(args.voxel_size), device=device)
     stack = np.stack(depths)
     t0 = time.perf_counter()
     volume.integrate_views(stack, Ks, Ts, depth_scale=1.0, depth_max=2.0)
@@ -308,8 +308,9 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def _max_blocks_for(voxel_size: float) -> int:
-    # the bin's surfaces with a +-8-voxel band, with room to spare
+def _blocks_for(voxel_size: float) -> int:
+    # the bin's surfaces with a +-8-voxel band, with room to spare: the volume starts this large
+    # instead of growing to it during the timed fusion
     block = 8 * voxel_size
     area = 2.0 * (BIN_SIZE[0] + 0.1) * (BIN_SIZE[1] + 0.1)
     return int(min(max(6 * area / block ** 2, 4096), 1 << 20))

@@ -504,22 +504,86 @@ def test_band_activation_covers_the_truncation_band(scene, device):
 # ---------------------------------------------------------------------------------------------
 # errors
 # ---------------------------------------------------------------------------------------------
-def test_full_table_raises_with_the_needed_count(scene, device):
+def _patch(depth, size=6):
+    out = np.zeros_like(depth)
+    h, w = out.shape
+    out[h // 2:h // 2 + size, w // 2:w // 2 + size] = depth[h // 2:h // 2 + size, w // 2:w // 2 + size]
+    return out
+
+
+def _same_volume(a, b):
+    assert a.num_blocks == b.num_blocks and block_set(a) == block_set(b)
+    ca, fa, wa = voxel_table(a)
+    cb, fb, wb = voxel_table(b)
+    oa, ob = np.lexsort(ca.T), np.lexsort(cb.T)
+    np.testing.assert_array_equal(ca[oa], cb[ob])
+    np.testing.assert_array_equal(fa[oa], fb[ob])
+    np.testing.assert_array_equal(wa[oa], wb[ob])
+    np.testing.assert_array_equal(as_np(a.nearest_observations(0.0, kind="numpy"))[oa],
+                                  as_np(b.nearest_observations(0.0, kind="numpy"))[ob])
+
+
+def test_block_table_grows_and_loses_nothing(scene, device):
+    # a long sequence into a table of 4 blocks: it grows (rehashing what it holds) as often as
+    # needed, and ends equal to a volume that had room from the start
     Ks, Ts, depths = scene
-    big = SparseTSDF(VOXEL, max_blocks=4000, device=device)
+    grown = SparseTSDF(VOXEL, initial_blocks=4, device=device)
+    roomy = SparseTSDF(VOXEL, initial_blocks=4000, device=device)
+    for vol in (grown, roomy):
+        vol.integrate(_patch(depths[0]), Ks[0], Ts[0], depth_scale=1.0)
+        for i in range(len(depths)):
+            vol.integrate(depths[i], Ks[i], Ts[i], depth_scale=1.0)  # per view: only touched blocks update
+        vol.integrate_views(depths[::-1], Ks[::-1], Ts[::-1], depth_scale=1.0)
+    assert grown.block_capacity >= grown.num_blocks > 4 * 4  # grew more than twice
+    assert roomy.block_capacity == 4000
+    _same_volume(grown, roomy)
+    pa, na = (as_np(x) for x in grown.extract_point_cloud(kind="numpy"))
+    pb, nb = (as_np(x) for x in roomy.extract_point_cloud(kind="numpy"))
+    oa, ob = np.lexsort(pa.T), np.lexsort(pb.T)
+    np.testing.assert_array_equal(pa[oa], pb[ob])
+    np.testing.assert_array_equal(na[oa], nb[ob])
+
+
+def test_full_table_raises_with_the_needed_count_and_keeps_the_volume(scene, device):
+    # max_blocks is the hard cap: past it the call raises before writing anything
+    Ks, Ts, depths = scene
+    big = SparseTSDF(VOXEL, device=device)
     big.integrate_views(depths, Ks, Ts, depth_scale=1.0)
     needed = big.num_blocks
-    small = SparseTSDF(VOXEL, max_blocks=needed // 3, device=device)
-    with pytest.raises(HashTableFullError, match=rf"needs {needed} blocks .*max_blocks={needed // 3}.*max_blocks >= {needed}"):
-        small.integrate_views(depths, Ks, Ts, depth_scale=1.0)
-    with pytest.raises(RuntimeError, match="reset"):
-        small.integrate_views(depths, Ks, Ts, depth_scale=1.0)
-    small.reset()
-    patch = np.zeros_like(depths[0])
-    h, w = patch.shape
-    patch[h // 2:h // 2 + 6, w // 2:w // 2 + 6] = depths[0][h // 2:h // 2 + 6, w // 2:w // 2 + 6]
-    small.integrate_views([patch], Ks[:1], Ts[:1], depth_scale=1.0)  # a small view fits after reset
-    assert 0 < small.num_blocks <= needed // 3
+    small = SparseTSDF(VOXEL, max_blocks=needed // 3, initial_blocks=2, device=device)
+    small.integrate(_patch(depths[1]), Ks[1], Ts[1], depth_scale=1.0)
+    before = SparseTSDF(VOXEL, device=device)
+    before.integrate(_patch(depths[1]), Ks[1], Ts[1], depth_scale=1.0)
+    for _ in range(2):  # and again: the failed call left nothing behind
+        with pytest.raises(HashTableFullError, match=rf"needs {needed} blocks .*max_blocks={needed // 3}.*"
+                                                     rf"max_blocks >= {needed}.*volume is unchanged"):
+            small.integrate_views(depths, Ks, Ts, depth_scale=1.0)
+        _same_volume(small, before)
+    # out-of-range samples raise and keep the volume too
+    far = np.array(Ts[0], dtype=np.float64).copy()
+    far[:3, 3] += [0.0, 0.0, -1e6]
+    with pytest.raises(ValueError, match="outside the block grid's coordinate range.*unchanged"):
+        small.integrate(depths[0], Ks[0], far, depth_scale=1.0)
+    _same_volume(small, before)
+    # still usable without reset()
+    for vol in (small, before):
+        vol.integrate_views([_patch(depths[0])], Ks[:1], Ts[:1], depth_scale=1.0)
+    _same_volume(small, before)
+
+
+def test_default_storage_is_small():
+    # the block table starts at 1 << 12 blocks of 12 bytes per voxel (6 KiB at L = 8), not the
+    # 192 MiB of 1 << 15 blocks allocated up front; measured as resident memory of the process
+    def rss():
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * 4096
+
+    start = rss()
+    vol = SparseTSDF(0.002)
+    grown = rss() - start
+    assert vol.block_capacity == 1 << 12
+    assert vol.memory_bytes == pytest.approx((1 << 12) * 512 * 12, rel=0.1)  # 24 MiB and the tables
+    assert grown < 48 * 2**20
 
 
 def test_bad_arguments_are_named(scene):

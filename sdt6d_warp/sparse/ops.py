@@ -46,7 +46,7 @@ from ..kernels import sparse_ops as K
 from ..kernels import voxelize as VK
 from .tensor import SparseTensor
 
-SITE_MAX = COORD_MAX  # largest site per axis: the hash key range (kernels/voxelize.py checks it)
+SITE_MAX = COORD_MAX  # largest site per axis: the hash key range, which kernels/voxelize.py enforces
 VOXEL_REDUCTIONS = ("mean", "max", "first")
 POOL_REDUCTIONS = ("mean", "max")
 

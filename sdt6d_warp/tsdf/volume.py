@@ -19,22 +19,30 @@ def _stream_for(device: str, kind: str):
     return _arrays.stream_scope(device, kind == "torch")
 
 
+# bytes a block costs per voxel: tsdf, weight and nearest observation, float32 each
+_BYTES_PER_VOXEL = 12
+
+
 class SparseTSDF:
     """A block-hashed sparse TSDF volume on one device.
 
     voxel_size: metres (> 0). block_resolution: L, voxels per block edge. trunc_voxels: tau in
-    voxels. max_blocks: capacity of the block table; tsdf, weight and nearest observation take
-    12 * L^3 bytes per block
-    (4 KiB at L = 8), allocated up front. activation: "surface" activates the blocks holding a
-    back-projected depth point (the paper's indicator I(b)); "band" also those the ray crosses
-    within +-tau of the depth (as Open3D). pixel_stride: only every n-th pixel of each row and
-    column activates blocks (Open3D uses 4); integration always uses every pixel. max_weight:
-    cap of the per-voxel observation weight (inf: a plain running average).
+    voxels. Blocks: tsdf, weight and nearest observation take 12 * L^3 bytes per block (6 KiB
+    at L = 8), plus about 36 bytes of table and index. The block table starts with room for
+    initial_blocks blocks (24 MiB at L = 8 for the default 1 << 12) and grows, by at least
+    doubling and rehashing what it holds, whenever an integration needs more; max_blocks is the
+    hard cap it never grows past (default: the most the int32 voxel index allows). An
+    integration that would need more than max_blocks raises HashTableFullError before any voxel
+    is written, and leaves the volume as it was. activation: "surface" activates the blocks
+    holding a back-projected depth point (the paper's indicator I(b)); "band" also those the ray
+    crosses within +-tau of the depth (as Open3D). pixel_stride: only every n-th pixel of each
+    row and column activates blocks (Open3D uses 4); integration always uses every pixel.
+    max_weight: cap of the per-voxel observation weight (inf: a plain running average).
     """
 
     def __init__(self, voxel_size: float, block_resolution: int = 8, trunc_voxels: float = 8.0,
-                 max_blocks: int = 1 << 15, device: Any = "cpu", activation: str = "surface",
-                 pixel_stride: int = 1, max_weight: float = math.inf):
+                 max_blocks: int | None = None, device: Any = "cpu", activation: str = "surface",
+                 pixel_stride: int = 1, max_weight: float = math.inf, initial_blocks: int = 1 << 12):
         voxel_size = float(voxel_size)
         if not (np.isfinite(voxel_size) and voxel_size > 0):
             raise ValueError(f"voxel_size must be a positive number of metres, got {voxel_size}")
@@ -42,17 +50,23 @@ class SparseTSDF:
             raise ValueError(f"block_resolution must be an integer in 1..32, got {block_resolution}")
         if not (np.isfinite(trunc_voxels) and trunc_voxels > 0):
             raise ValueError(f"trunc_voxels must be positive, got {trunc_voxels}")
+        L = int(block_resolution)
+        index_limit = (2**31 - 1) // L ** 3  # blocks whose voxels an int32 index can address
+        if max_blocks is None:
+            max_blocks = index_limit
         if int(max_blocks) != max_blocks or int(max_blocks) <= 0:
-            raise ValueError(f"max_blocks must be a positive integer, got {max_blocks}")
+            raise ValueError(f"max_blocks must be a positive integer or None, got {max_blocks}")
+        if int(max_blocks) > index_limit:
+            raise ValueError(f"max_blocks * block_resolution^3 = {int(max_blocks) * L ** 3} exceeds the int32 voxel "
+                             f"index (max_blocks <= {index_limit} at block_resolution={L})")
+        if int(initial_blocks) != initial_blocks or int(initial_blocks) <= 0:
+            raise ValueError(f"initial_blocks must be a positive integer, got {initial_blocks}")
         if activation not in ("surface", "band"):
             raise ValueError(f"activation must be 'surface' or 'band', got {activation!r}")
         if int(pixel_stride) != pixel_stride or int(pixel_stride) < 1:
             raise ValueError(f"pixel_stride must be a positive integer, got {pixel_stride}")
         if not max_weight >= 1:
             raise ValueError(f"max_weight must be >= 1, got {max_weight}")
-        L = int(block_resolution)
-        if int(max_blocks) * L ** 3 >= 2**31:
-            raise ValueError(f"max_blocks * block_resolution^3 = {int(max_blocks) * L ** 3} exceeds the int32 voxel index")
         _arrays.init_warp()
         self.device = _arrays.normalize_device(device)
         self.voxel_size = voxel_size
@@ -66,21 +80,43 @@ class SparseTSDF:
         self.max_weight = float(max_weight)
 
         dev = self.device
-        self.table = VoxelHashTable(self.max_blocks, device=dev)
-        n_vox = self.max_blocks * L ** 3
-        self._tsdf = wp.zeros(n_vox, dtype=wp.float32, device=dev)
-        self._weight = wp.zeros(n_vox, dtype=wp.float32, device=dev)
-        self._nearest = wp.zeros(n_vox, dtype=wp.float32, device=dev)
-        self._block_coords = wp.zeros(self.max_blocks, dtype=wp.vec3i, device=dev)
-        self._block_stamp = wp.full(self.max_blocks, value=-1, dtype=wp.int32, device=dev)
-        self._slot_stamp = wp.full(self.table.capacity, value=-1, dtype=wp.int32, device=dev)
         self._range_errors = wp.zeros(1, dtype=wp.int32, device=dev)
         self._status = wp.zeros(3, dtype=wp.int32, device=dev)
         self._views = ViewBatch(dev)
         self._num_blocks = 0
         self._stamp = 0
         self._kind = "numpy"
-        self._broken: str | None = None
+        self._allocate(min(int(initial_blocks), self.max_blocks))
+
+    def _allocate(self, capacity: int, keep: int = 0) -> None:
+        """Storage for `capacity` blocks holding the first `keep` blocks of the current storage:
+        their keys rehashed into a new table with the same dense indices, their voxels copied.
+        Used to grow, and to drop the blocks a failed activation inserted (keep = the blocks
+        before it)."""
+        dev, L3 = self.device, self.block_resolution ** 3
+        table = VoxelHashTable(capacity, device=dev)
+        tsdf, weight, nearest = (wp.zeros(capacity * L3, dtype=wp.float32, device=dev) for _ in range(3))
+        block_coords = wp.zeros(capacity, dtype=wp.vec3i, device=dev)
+        if keep:
+            keys = self.table.keys_by_index()[:keep]  # dense indices 0..keep-1, valid after an overflow too
+            table.insert_keys_with_values(keys, wp.array(np.arange(keep, dtype=np.int32), device=dev))
+            for new, old in ((tsdf, self._tsdf), (weight, self._weight), (nearest, self._nearest)):
+                wp.copy(new, old, count=keep * L3)
+            wp.copy(block_coords, self._block_coords, count=keep)
+        self.table = table
+        self._tsdf, self._weight, self._nearest = tsdf, weight, nearest
+        self._block_coords = block_coords
+        self._block_stamp = wp.full(capacity, value=-1, dtype=wp.int32, device=dev)
+        self._slot_stamp = wp.full(table.capacity, value=-1, dtype=wp.int32, device=dev)
+        self._range_errors.zero_()
+        self.block_capacity = capacity
+
+    @property
+    def memory_bytes(self) -> int:
+        """Device bytes the volume's block storage holds now (voxels, block table, block index)."""
+        voxels = self.block_capacity * self.block_resolution ** 3 * _BYTES_PER_VOXEL
+        table = self.table.capacity * (8 + 4 + 4)  # key, value, stamp per slot
+        return voxels + table + self.block_capacity * (12 + 4)  # block coordinates and stamps
 
     # -- state ------------------------------------------------------------------------------
     @property
@@ -89,8 +125,9 @@ class SparseTSDF:
         return self._num_blocks
 
     def reset(self) -> None:
-        """Forget every block and observation; buffers are kept (only the used part is cleared)."""
-        used = min(int(self.table.counter.numpy()[0]), self.max_blocks)
+        """Forget every block and observation; the grown storage is kept (only the used part is
+        cleared)."""
+        used = min(int(self.table.counter.numpy()[0]), self.block_capacity)
         n = used * self.block_resolution ** 3
         with wp.ScopedDevice(self.device):
             self.table.reset()
@@ -103,7 +140,6 @@ class SparseTSDF:
             self._range_errors.zero_()
         self._num_blocks = 0
         self._stamp = 0
-        self._broken = None
 
     def block_coords(self, kind: str | None = None) -> Any:
         """(B, 3) int32 block coordinates of the active blocks, in dense-index order."""
@@ -130,8 +166,6 @@ class SparseTSDF:
         self._integrate(depths, Ks, Ts, depth_scale, depth_min, depth_max, masks, single=False)
 
     def _integrate(self, depths, Ks, Ts, depth_scale, depth_min, depth_max, masks, single: bool) -> None:
-        if self._broken:
-            raise RuntimeError(self._broken)
         first = first_array(depths)
         kind = _arrays.array_kind(first)
         inputs = [first] + ([first_array(masks)] if masks is not None else [])
@@ -149,42 +183,58 @@ class SparseTSDF:
                 self.block_size, self.trunc, 1 if self.activation == "band" else 0]
 
     def _activate(self, views: ViewBatch) -> None:
+        """Insert the blocks this call touches, growing the storage when they do not fit. Nothing
+        but the block table is written here, so a failure can restore the volume as it was."""
+        before = self._num_blocks
+        used, failed, out_of_range = self._run_activation(views)
+        if out_of_range:
+            self._allocate(self.block_capacity, keep=before)
+            raise ValueError(
+                f"{out_of_range} depth samples fall outside the block grid's coordinate range "
+                f"({COORD_MIN}..{COORD_MAX} blocks of {self.block_size:g} m per axis); check the extrinsics "
+                f"(world->camera, metres) and depth_scale; the volume is unchanged"
+            )
+        if failed:
+            needed = self._blocks_needed(views)
+            if needed > self.max_blocks:
+                self._allocate(self.block_capacity, keep=before)
+                raise HashTableFullError(
+                    f"SparseTSDF needs {needed} blocks but has max_blocks={self.max_blocks}; construct it with "
+                    f"max_blocks >= {needed} (each block costs {_BYTES_PER_VOXEL * self.block_resolution ** 3} "
+                    f"bytes); the volume is unchanged"
+                )
+            # at least doubling keeps the number of rehashes logarithmic in the final size
+            self._allocate(min(self.max_blocks, max(needed, 2 * self.block_capacity)), keep=before)
+            used, failed, out_of_range = self._run_activation(views)
+            if failed or out_of_range:  # the capacity was counted for exactly these views
+                raise RuntimeError(f"SparseTSDF: block activation failed after growing to {self.block_capacity} blocks")
+        self._num_blocks = used
+        t = self.table
+        wp.launch(_k.gather_blocks, dim=t.capacity,
+                  inputs=[t.table_keys, t.table_values, self._slot_stamp],
+                  outputs=[self._block_coords, self._block_stamp], device=self.device)
+
+    def _run_activation(self, views: ViewBatch) -> tuple[int, int, int]:
+        """One activation launch into the current table; (blocks, failed insertions, samples off
+        the key range) with one host read."""
         t = self.table
         if views.num_runs:
             wp.launch(_k.activate_blocks, dim=views.num_runs,
-                      inputs=self._activation_inputs(views) + [self.max_blocks, self._stamp],
+                      inputs=self._activation_inputs(views) + [self.block_capacity, self._stamp],
                       outputs=[t.table_keys, t.table_values, t.counter, self._slot_stamp, self._range_errors],
                       device=self.device)
         wp.launch(_k.read_status, dim=1, inputs=[t.counter, self._range_errors], outputs=[self._status],
                   device=self.device)
         used, failed, out_of_range = (int(v) for v in self._status.numpy())
-        if out_of_range:
-            self._broken = ("the volume holds a partial update after a failed integration; call reset() "
-                            "before integrating again")
-            raise ValueError(
-                f"{out_of_range} depth samples fall outside the block grid's coordinate range "
-                f"({COORD_MIN}..{COORD_MAX} blocks of {self.block_size:g} m per axis); check the extrinsics "
-                f"(world->camera, metres) and depth_scale"
-            )
-        if failed:
-            needed = self._blocks_needed(views)
-            self._broken = ("the block table overflowed in an earlier call; call reset() (or build a SparseTSDF "
-                            "with a larger max_blocks) before integrating again")
-            raise HashTableFullError(
-                f"SparseTSDF needs {needed} blocks but has max_blocks={self.max_blocks}; construct it with "
-                f"max_blocks >= {needed} (each block costs {12 * self.block_resolution ** 3} bytes)"
-            )
-        self._num_blocks = used
-        wp.launch(_k.gather_blocks, dim=t.capacity,
-                  inputs=[t.table_keys, t.table_values, self._slot_stamp],
-                  outputs=[self._block_coords, self._block_stamp], device=self.device)
+        return used, failed, out_of_range
 
     def _blocks_needed(self, views: ViewBatch) -> int:
-        """Distinct blocks the volume would hold after this call (error path only): redo the
-        activation into scratch tables, doubling them until one is large enough."""
+        """Distinct blocks the volume would hold after this call (after an overflow only): redo
+        the activation into scratch tables, quadrupling them until one is large enough. The
+        table's keys include those the failed activation inserted: they are this call's too."""
         keys = self.table.table_keys.numpy()
         resident = keys[keys != np.uint64(0xFFFFFFFFFFFFFFFF)]
-        size = max(2 * self.max_blocks, 2 * resident.size, 16)
+        size = max(2 * self.block_capacity, 2 * resident.size, 16)
         while True:
             scratch = VoxelHashTable(size, device=self.device)
             scratch.insert_keys(wp.array(resident, dtype=wp.uint64, device=self.device))
