@@ -571,6 +571,40 @@ def test_full_table_raises_with_the_needed_count_and_keeps_the_volume(scene, dev
     _same_volume(small, before)
 
 
+def test_depth_units_trap(scene, device):
+    # float metres with Open3D's default depth_scale 1000 fuse 1000x too near: warned about;
+    # depth_scale=None means metres
+    import warnings
+
+    from sdt6d_warp.tsdf import DepthUnitsWarning
+
+    torch = pytest.importorskip("torch")
+
+    Ks, Ts, depths = scene
+    tdev = "cpu" if device == "cpu" else "cuda:0"
+    for depth in (depths[0], torch.as_tensor(depths[0], device=tdev)):
+        with pytest.warns(DepthUnitsWarning, match="depth_scale=1.0"):
+            SparseTSDF(VOXEL, device=device).integrate(depth, Ks[0], Ts[0], depth_min=0.0)
+    with pytest.warns(DepthUnitsWarning):
+        SparseTSDF(VOXEL, device=device).integrate_views(depths, Ks, Ts)
+    with pytest.warns(DepthUnitsWarning):
+        backproject(depths[0], Ks[0], Ts[0], depth_max=3e3, device=device)
+    # the same scene in float millimetres is what depth_scale 1000 means: no warning
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", DepthUnitsWarning)
+        p = as_np(backproject(depths[0] * 1000.0, Ks[0], Ts[0], device=device))
+        np.testing.assert_allclose(p, backproject_np(depths[0], Ks[0], Ts[0]), atol=2e-6)
+        # None: metres, against the numpy back-projection
+        p = as_np(backproject(depths[0], Ks[0], Ts[0], depth_scale=None, device=device))
+        np.testing.assert_allclose(p, backproject_np(depths[0], Ks[0], Ts[0]), atol=1e-6)
+        a = SparseTSDF(VOXEL, device=device)
+        a.integrate_views(depths, Ks, Ts, depth_scale=None)
+        sure, maybe = surface_blocks_np(depths, Ks, Ts, 8 * VOXEL)
+        assert sure <= block_set(a) <= sure | maybe
+    with pytest.raises(ValueError, match=r"depth_scale=None means float depth in metres, but depth holds uint16"):
+        backproject(np.round(depths[0] * 1000).astype(np.uint16), Ks[0], Ts[0], depth_scale=None)
+
+
 def test_default_storage_is_small():
     # the block table starts at 1 << 12 blocks of 12 bytes per voxel (6 KiB at L = 8), not the
     # 192 MiB of 1 << 15 blocks allocated up front; measured as resident memory of the process

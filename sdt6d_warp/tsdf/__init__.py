@@ -25,8 +25,11 @@ Conventions, where Open3D, BOP and spconv differ:
 - Projection: a voxel centre goes to the nearest pixel, pixel centres at integer coordinates
   (OpenCV / BOP). (Open3D truncates the projected coordinate instead.)
 - Depth: depth_m = depth / depth_scale for every dtype, as in Open3D: the default 1000 reads uint16
-  millimetres; pass 1.0 for float metres. A BOP depth_scale s (millimetres per unit) is 1000 / s
-  here. 0, NaN, inf and values outside [depth_min, depth_max] are invalid and ignored.
+  millimetres; pass 1.0 (or None, which means metres and accepts float depth only) for float
+  metres, as every MultiViewSample holds. Float depth whose valid values all lie below 20 given
+  with depth_scale 1000 is almost surely metres and draws a DepthUnitsWarning. A BOP depth_scale
+  s (millimetres per unit) is 1000 / s here. 0, NaN, inf and values outside [depth_min,
+  depth_max] are invalid and ignored.
 - Extrinsics are world->camera 4x4 (BOP's cam_R_w2c, cam_t_w2c in metres), OpenCV camera axes.
 - Extraction keeps voxels with weight >= weight_threshold (Open3D uses >, with a default of 3,
   which drops surfaces seen by three views or fewer); the default 1 keeps single-view surfaces.
@@ -55,6 +58,7 @@ The package, one concern per file:
 """
 from ..hashmap import HashTableFullError
 from .backproject import backproject, fuse_point_cloud
+from .views import DepthUnitsWarning
 from .volume import SparseTSDF
 
-__all__ = ["SparseTSDF", "backproject", "fuse_point_cloud", "HashTableFullError"]
+__all__ = ["SparseTSDF", "backproject", "fuse_point_cloud", "HashTableFullError", "DepthUnitsWarning"]

@@ -12,15 +12,16 @@ from ..hashmap import COORD_MAX, COORD_MIN, VoxelHashTable
 from .views import ViewBatch, first_array, load_views, scan_total
 
 
-def backproject(depth: Any, K: Any, T_w2c: Any, depth_scale: float = 1000.0, depth_min: float = 0.0,
-                depth_max: float = 3.0, mask: Any = None, voxel_size: float | None = None, device: Any = None):
+def backproject(depth: Any, K: Any, T_w2c: Any, depth_scale: float | None = 1000.0,
+                depth_min: float = 0.0, depth_max: float = 3.0, mask: Any = None, voxel_size: float | None = None,
+                device: Any = None):
     """World points (N, 3) of the valid pixels of one depth image, in pixel order (row-major),
     optionally averaged per voxel of `voxel_size` metres. Same conventions as SparseTSDF."""
     return _points(depth, K, T_w2c, depth_scale, depth_min, depth_max, mask, voxel_size, device, single=True)
 
 
-def fuse_point_cloud(depths: Any, Ks: Any, Ts: Any, depth_scale: float = 1000.0, depth_min: float = 0.0,
-                     depth_max: float = 3.0, masks: Any = None, voxel_size: float | None = None,
+def fuse_point_cloud(depths: Any, Ks: Any, Ts: Any, depth_scale: float | None = 1000.0,
+                     depth_min: float = 0.0, depth_max: float = 3.0, masks: Any = None, voxel_size: float | None = None,
                      device: Any = None):
     """The paper's fused point cloud P: the union over views of the back-projected points
     (view by view, pixel order), or with `voxel_size` the mean point of each occupied voxel of

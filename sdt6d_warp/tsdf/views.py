@@ -10,6 +10,7 @@ views. Buffers are kept and reused across calls. No torch import.
 from __future__ import annotations
 
 import sys
+import warnings
 from typing import Any
 
 import numpy as np
@@ -53,6 +54,55 @@ def _matrices(x: Any, count: int | None, size: int, name: str, allow_shared: boo
         want = f"({count}, {size}, {size})" if count is not None else f"(N, {size}, {size})"
         raise ValueError(f"{name} must have shape {want}, got {arr.shape}")
     return arr
+
+
+class DepthUnitsWarning(UserWarning):
+    """Float depth that looks like metres was read with depth_scale=1000 (as millimetres)."""
+
+
+# Valid float depth all below this many units, read as millimetres (depth_scale 1000), would put
+# the whole scene within 2 cm of the camera: it is almost surely metres.
+_METRES_HINT = 20.0
+
+
+def _is_float_image(im: Any) -> bool:
+    if _arrays.is_torch(im):
+        return im.is_floating_point()
+    if _arrays.is_warp(im):
+        return im.dtype in (wp.float16, wp.float32, wp.float64)
+    return np.asarray(im).dtype.kind == "f"
+
+
+def _valid_max(im: Any) -> float:
+    """Largest finite positive value of a float image (0 when it has none); one host read."""
+    if _arrays.is_torch(im):
+        t = im.detach()
+        valid = t[(t > 0) & t.isfinite()]
+        return float(valid.max()) if valid.numel() else 0.0
+    a = _arrays.to_numpy(im)
+    valid = a[(a > 0) & np.isfinite(a)]
+    return float(valid.max()) if valid.size else 0.0
+
+
+def resolve_depth_scale(depth_scale: float | None, images: list, name: str) -> float:
+    """The depth_scale to divide by: None means metres (float depth only); with Open3D's 1000,
+    float depth whose valid values all lie below 20 draws a DepthUnitsWarning (once per
+    process, Python's default filter), since it is almost surely metres."""
+    if depth_scale is None:
+        for i, im in enumerate(images):
+            if not _is_float_image(im):
+                raise ValueError(f"depth_scale=None means float depth in metres, but {name}"
+                                 f"{'' if len(images) == 1 else f'[{i}]'} holds {getattr(im, 'dtype', type(im))}; "
+                                 "give its scale in units per metre (e.g. 1000 for uint16 millimetres)")
+        return 1.0
+    if float(depth_scale) == 1000.0:
+        for im in images:
+            if _is_float_image(im) and 0.0 < _valid_max(im) < _METRES_HINT:
+                warnings.warn(f"{name}: float depth with every valid value below {_METRES_HINT:g} was given with "
+                              "depth_scale=1000, which reads it as millimetres and fuses the scene 1000x too near; "
+                              "for depth in metres pass depth_scale=1.0 (or None)", DepthUnitsWarning)
+                break
+    return depth_scale
 
 
 def _check_depth_params(depth_scale: float, depth_min: float, depth_max: float) -> None:
@@ -288,6 +338,7 @@ def load_views(batch: ViewBatch, depths: Any, Ks: Any, Ts: Any, depth_scale, dep
         _check_intrinsics(K, n)
     for T, n in zip(Tm, tnames):
         check_rigid(T, n)
+    depth_scale = resolve_depth_scale(depth_scale, images, names[0])
     _check_depth_params(float(depth_scale), float(depth_min), float(depth_max))
     batch.load(images, Km, Tm, float(depth_scale), float(depth_min), float(depth_max), mask_list, pixel_stride, names)
 

@@ -146,16 +146,18 @@ class SparseTSDF:
         return _arrays.from_warp(wp.clone(self._block_coords[: self._num_blocks]), kind or self._kind)
 
     # -- integration ----------------------------------------------------------------------------
-    def integrate(self, depth: Any, K: Any, T_w2c: Any, depth_scale: float = 1000.0, depth_min: float = 0.0,
-                  depth_max: float = 3.0, mask: Any = None) -> None:
+    def integrate(self, depth: Any, K: Any, T_w2c: Any, depth_scale: float | None = 1000.0,
+                  depth_min: float = 0.0, depth_max: float = 3.0, mask: Any = None) -> None:
         """Fuse one depth image (H, W) seen with intrinsics K (3, 3) from world->camera T_w2c (4, 4).
 
         Open3D's semantics: the blocks this view touches are activated, then only those blocks are
         updated with this view. mask (H, W), optional: pixels where it is false or 0 are ignored.
+        depth_scale: depth units per metre (Open3D's default 1000 reads uint16 millimetres; 1.0 or
+        None for float metres, as a MultiViewSample holds).
         """
         self._integrate(depth, K, T_w2c, depth_scale, depth_min, depth_max, mask, single=True)
 
-    def integrate_views(self, depths: Any, Ks: Any, Ts: Any, depth_scale: float = 1000.0,
+    def integrate_views(self, depths: Any, Ks: Any, Ts: Any, depth_scale: float | None = 1000.0,
                         depth_min: float = 0.0, depth_max: float = 3.0, masks: Any = None) -> None:
         """Fuse V views at once: a list of (H_i, W_i) depth images (sizes may differ) or one
         (V, H, W) array, Ks (V, 3, 3) or one shared (3, 3), Ts (V, 4, 4) world->camera.
