@@ -70,3 +70,16 @@ def test_evaluate_add_family_distances_and_misses(device):
     assert out["per_class"][2]["ADD(-S)_<2cm"] == 50.0
     table = add_family_table({"class 2": out["per_class"][2], "ALL": out["ALL"]})
     assert "ADD-S AUC" in table and "50.0" in table
+
+
+def test_device_follows_the_inputs(monkeypatch):
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # numpy inputs stay on the CPU
+    cube = np.array([[x, y, z] for x in (-0.01, 0.01) for y in (-0.01, 0.01) for z in (-0.01, 0.01)])
+    t = np.array([0.0, 0.0, 0.7])
+    out = evaluate_add_family([(2, np.eye(3), t, np.eye(3), t + [0.003, 0.004, 0.0])], {2: cube})
+    assert out["records"][0]["add"] == pytest.approx(0.005, abs=1e-12)
+    out = evaluate_add_family([(2, torch.eye(3), torch.as_tensor(t), torch.eye(3), torch.as_tensor(t + [0.0, 0.0, 0.002]))],
+                              {2: torch.as_tensor(cube)})
+    assert out["records"][0]["adds"] == pytest.approx(0.002, abs=1e-12)

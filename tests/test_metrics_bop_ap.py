@@ -333,3 +333,23 @@ def test_matches_toolkit_structured_reference(device):
             assert got["per_object"][o][key] == pytest.approx(ap, abs=1e-12), (et.name, o)
     # and the test is not trivial: some thresholds are passed, some not
     assert 0.0 < got["AP"] < 1.0
+
+
+def test_device_follows_the_inputs(monkeypatch):
+    # numpy inputs are scored on the CPU even where CUDA exists; before, CUDA was picked whenever
+    # torch saw it (here a CPU-only torch that claims a GPU: any CUDA tensor would raise)
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    gt = {(0, 0): gt_image((1, T0, 0.9), (1, shifted(0.2), 0.5))}
+    ests = [est(0, 1, 0.9, T0), est(0, 1, 0.8, shifted(0.2 + 0.32 * DIAM))]
+    s = evaluate_bop24(ests, gt, MODELS)
+    # one exact hit, one 0.32-diameter shift of the second GT: of the MSSD thresholds 0.05..0.5,
+    # 0.35..0.5 (4) count it, AP 1; the other 6 see recall 1/2 at precision 1 (COCO's 101 points:
+    # 51 of them), AP 51/101
+    ap_mssd = (4 * 1.0 + 6 * 51 / 101) / 10
+    assert s["AP_MSSD"] == pytest.approx(ap_mssd)
+    # torch inputs on the CPU, and an explicit device, agree
+    models_t = {k: EvalModel(torch.as_tensor(m.pts), m.diameter, m.syms) for k, m in MODELS.items()}
+    assert evaluate_bop24(ests, gt, models_t)["AP_MSSD"] == pytest.approx(ap_mssd)
+    assert evaluate_bop24(ests, gt, MODELS, device="cpu")["AP_MSSD"] == pytest.approx(ap_mssd)

@@ -28,7 +28,8 @@ from typing import Iterable, Mapping, Sequence
 import numpy as np
 import torch
 
-from .pose_error import DEFAULT_CHUNK_ELEMS, add_batch, adi_batch
+from .._arrays import to_numpy
+from .pose_error import DEFAULT_CHUNK_ELEMS, add_batch, adi_batch, pick_device
 
 __all__ = ["YCB_SYMMETRIC_CLASS_IDS", "voc_auc", "accuracy_below", "add_family_scores", "InstanceDistances",
            "evaluate_add_family", "AUC_MAX_THRESHOLD_M", "ACCURACY_THRESHOLD_M"]
@@ -116,9 +117,11 @@ def evaluate_add_family(pairs: Sequence[tuple], models: Mapping[int, np.ndarray]
     pairs: one tuple (cls_id, R_gt, t_gt, R_est, t_est) per GT instance, metres, with R_est and
         t_est None when the instance was missed (a failure).
     models: {cls_id: (n, 3) model points in metres}.
-    Returns add_family_scores(...) plus 'records' (the per-instance distances).
+    Returns add_family_scores(...) plus 'records' (the per-instance distances). Distances are
+    computed where the inputs live (CPU for numpy), or on `device` when given.
     """
-    dev = torch.device(device) if device is not None else torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    # the device follows the inputs (model points, then poses), or `device=` moves the work
+    dev = pick_device(device, *models.values(), *(x for p in pairs[:1] for x in p[1:]))
     by_cls: dict = {}
     for k, p in enumerate(pairs):
         if len(p) != 5:
@@ -132,10 +135,10 @@ def evaluate_add_family(pairs: Sequence[tuple], models: Mapping[int, np.ndarray]
             continue
         if cls_id not in models:
             raise KeyError(f"models: no model points for class {cls_id}")
-        stack = lambda j: torch.as_tensor(np.stack([np.asarray(pairs[k][j], dtype=np.float64).reshape(-1) for k in found]),
-                                          dtype=dtype, device=dev)
+        stack = lambda j: torch.as_tensor(np.stack([np.asarray(to_numpy(pairs[k][j]), dtype=np.float64).reshape(-1)
+                                                    for k in found]), dtype=dtype, device=dev)
         Rg, tg, Re, te = stack(1).reshape(-1, 3, 3), stack(2), stack(3).reshape(-1, 3, 3), stack(4)
-        pts = torch.as_tensor(np.asarray(models[cls_id], dtype=np.float64), dtype=dtype, device=dev)
+        pts = torch.as_tensor(models[cls_id], dtype=dtype, device=dev)
         add_d[found] = add_batch(Re, te, Rg, tg, pts, dtype=dtype, chunk_elems=chunk_elems).cpu().numpy()
         adds_d[found] = adi_batch(Re, te, Rg, tg, pts, dtype=dtype, chunk_elems=chunk_elems).cpu().numpy()
     records = [InstanceDistances(int(p[0]), float(add_d[k]), float(adds_d[k])) for k, p in enumerate(pairs)]

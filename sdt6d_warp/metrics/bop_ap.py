@@ -38,7 +38,8 @@ import numpy as np
 import torch
 
 from ..data.symmetry import scale_symmetries, symmetry_transformations
-from .pose_error import DEFAULT_CHUNK_ELEMS, mspd_batch, mssd_batch
+from .._arrays import to_numpy
+from .pose_error import DEFAULT_CHUNK_ELEMS, mspd_batch, mssd_batch, pick_device
 from .results_io import PoseEstimate
 
 __all__ = ["EvalModel", "GTInstance", "ImageGT", "ErrorType", "BOP24_ERROR_TYPES", "coco_interpolated_ap",
@@ -225,10 +226,13 @@ class _Group:
     mspd: np.ndarray = None
 
 
-def _default_device(device):
-    if device is not None:
-        return torch.device(device)
-    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+def _inputs_device(device, estimates, gt, models) -> torch.device:
+    """`device`, else where the inputs are: the first torch tensor among the model points, the
+    first estimate's pose and the first GT instance's pose; else the CPU."""
+    first_gt = next(iter(gt.values()), None)
+    gt_pose = (first_gt.instances[0].R, first_gt.instances[0].t) if first_gt is not None and first_gt.instances else ()
+    est_pose = (estimates[0].R, estimates[0].t) if estimates else ()
+    return pick_device(device, *(m.pts for m in models.values()), *est_pose, *gt_pose)
 
 
 def _normalized(group: _Group, et: ErrorType, model: EvalModel, mm_per_unit: float) -> np.ndarray:
@@ -254,11 +258,13 @@ def evaluate_bop24(estimates: Iterable[PoseEstimate], gt: Mapping[tuple, ImageGT
     (bop24_mAP, bop24_mAP_mssd, bop24_mAP_mspd, bop24_mAP_mssd_mm, bop25_mAP, bop25_mAP_mm),
     per_object {obj_id: {AP_MSSD, AP_MSPD, AP_MSSD_mm, num_gt, excluded}}, per_threshold
     {error name: {'thresholds': [...], 'ap': {obj_id: [...]}}}, counts and the average time per
-    image (-1 when some estimate has none). A mean over no object is nan.
+    image (-1 when some estimate has none). A mean over no object is nan. The errors are computed
+    where the inputs live (CPU for numpy; the device of torch model points or poses), or on
+    `device` when given.
     """
     estimates = list(estimates)
     excluded = {int(o) for o in exclude_obj_ids}
-    dev = _default_device(device)
+    dev = _inputs_device(device, estimates, gt, models)
     kept, ignored = keep_top_estimates_per_image(estimates, max_estimates_per_image)
 
     # average run time per image, as eval_bop24_pose.py (all estimates must carry a time)
@@ -317,7 +323,8 @@ def evaluate_bop24(estimates: Iterable[PoseEstimate], gt: Mapping[tuple, ImageGT
         grp.mspd = np.full((E, G), np.inf)
     for obj_id, p in pairs.items():
         m = models[obj_id]
-        Re, te, Rg, tg, K = (torch.as_tensor(np.stack(p[k]), dtype=dtype, device=dev) for k in ("Re", "te", "Rg", "tg", "K"))
+        Re, te, Rg, tg, K = (torch.as_tensor(np.stack([to_numpy(x) for x in p[k]]), dtype=dtype, device=dev)
+                             for k in ("Re", "te", "Rg", "tg", "K"))
         pts = torch.as_tensor(m.pts, dtype=dtype, device=dev)
         res = {}
         if "mssd" in need:

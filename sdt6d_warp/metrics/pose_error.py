@@ -123,7 +123,9 @@ def _intrinsics(K: Any, B: int, dtype, device) -> torch.Tensor:
     raise ValueError(f"K: expected a 3x3 intrinsic matrix or one per pose ({B}, 3, 3), got shape {tuple(Kt.shape)}")
 
 
-def _pick_device(device, *xs) -> torch.device | None:
+def pick_device(device, *xs) -> torch.device:
+    """The project's device rule: `device` when given, else the device of the first torch tensor
+    among `xs`, else the CPU (numpy inputs live there); never CUDA just because it exists."""
     if device is not None:
         return torch.device(device)
     for x in xs:
@@ -199,7 +201,7 @@ def mssd_batch(R_est, t_est, R_gt, t_gt, pts, syms=None, *, early_out_diameter: 
     early_out_diameter: when given, pairs with |t_est - t_gt| >= diameter get +inf without being
     evaluated (the BOP evaluator's rule; the diameter in the same units).
     """
-    dev = _pick_device(device, R_est, pts)
+    dev = pick_device(device, R_est, pts)
     R_e, t_e, R_g, t_g = _pose_pairs(R_est, t_est, R_gt, t_gt, dtype, dev)
     x = _points(pts, dtype, dev)
     Rs, ts = _symmetries(syms, dtype, dev)
@@ -217,7 +219,7 @@ def mssd_batch(R_est, t_est, R_gt, t_gt, pts, syms=None, *, early_out_diameter: 
 def mspd_batch(R_est, t_est, R_gt, t_gt, K, pts, syms=None, *, device=None, dtype: torch.dtype = torch.float64,
                chunk_elems: int | None = DEFAULT_CHUNK_ELEMS):
     """MSPD of B pose pairs against one model; (B,) errors in pixels. K: (3, 3) or (B, 3, 3)."""
-    dev = _pick_device(device, R_est, pts)
+    dev = pick_device(device, R_est, pts)
     R_e, t_e, R_g, t_g = _pose_pairs(R_est, t_est, R_gt, t_gt, dtype, dev)
     Kb = _intrinsics(K, R_e.shape[0], dtype, dev)
     x = _points(pts, dtype, dev)
@@ -231,7 +233,7 @@ def mspd_batch(R_est, t_est, R_gt, t_gt, K, pts, syms=None, *, device=None, dtyp
 def add_batch(R_est, t_est, R_gt, t_gt, pts, *, device=None, dtype: torch.dtype = torch.float64,
               chunk_elems: int | None = DEFAULT_CHUNK_ELEMS):
     """ADD of B pose pairs against one model; (B,) mean point distances."""
-    dev = _pick_device(device, R_est, pts)
+    dev = pick_device(device, R_est, pts)
     R_e, t_e, R_g, t_g = _pose_pairs(R_est, t_est, R_gt, t_gt, dtype, dev)
     x = _points(pts, dtype, dev)
     B, n = R_e.shape[0], x.shape[0]
@@ -260,9 +262,9 @@ def adi_batch(R_est, t_est, R_gt, t_gt, pts, *, device=None, dtype: torch.dtype 
     """
     if method not in ("auto", "matmul", "kdtree"):
         raise ValueError(f"method: expected 'auto', 'matmul' or 'kdtree', got {method!r}")
-    if method == "kdtree" or (method == "auto" and _pick_device(device, R_est, pts).type == "cpu" and _cKDTree() is not None):
+    if method == "kdtree" or (method == "auto" and pick_device(device, R_est, pts).type == "cpu" and _cKDTree() is not None):
         return _adi_kdtree(R_est, t_est, R_gt, t_gt, pts, dtype)
-    dev = _pick_device(device, R_est, pts)
+    dev = pick_device(device, R_est, pts)
     R_e, t_e, R_g, t_g = _pose_pairs(R_est, t_est, R_gt, t_gt, dtype, dev)
     x = _points(pts, dtype, dev)
     B, n = R_e.shape[0], x.shape[0]
