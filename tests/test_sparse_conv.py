@@ -142,9 +142,10 @@ def test_unaligned_features(device, algo):
     assert unaligned.data_ptr() % 16 != 0
     w = torch.randn(8, 3, 3, 3, 16, generator=g).to(device)
     b = torch.randn(8, generator=g).to(device)
-    # (BLAS may pick another kernel for an unaligned operand, so equal to rounding, not bitwise)
-    torch.testing.assert_close(sparse_conv(unaligned, w, b, kmap, algo=algo),
-                               sparse_conv(unaligned.clone(), w, b, kmap, algo=algo), atol=1e-5, rtol=1e-5)
+    # against the dense conv3d of the densified input, in float64 on the CPU
+    x64, w64, b64 = unaligned.cpu().double(), w.cpu().double(), b.cpu().double()
+    ref = _at(F.conv3d(_dense(x64, idx.cpu(), SHAPE), w64.permute(0, 4, 1, 2, 3), b64, padding=1), idx.cpu())
+    torch.testing.assert_close(sparse_conv(unaligned, w, b, kmap, algo=algo).cpu().double(), ref, atol=1e-4, rtol=1e-4)
 
 
 @pytest.mark.parametrize("strided", [False, True])

@@ -160,9 +160,10 @@ class MvYcbDataset:
             if not isinstance(data, dict) or "cam" not in data:
                 raise MvYcbFormatError(f"{pose_path}: missing the 'cam' entry")
             try:
-                T_w2c = _check_rigid(cam_w2c_from_yaml(data["cam"]), f"{pose_path} 'cam'")
-            except ValueError as e:
-                raise MvYcbFormatError(f"{pose_path}: 'cam' is not a 4x4 matrix ({e})") from None
+                T_w2c = cam_w2c_from_yaml(data["cam"])
+            except (ValueError, np.linalg.LinAlgError) as e:
+                raise MvYcbFormatError(f"{pose_path}: 'cam' is not an invertible 4x4 matrix ({e})") from None
+            T_w2c = _check_rigid(T_w2c, f"{pose_path} 'cam'")
             objects = {}
             for name, entry in data.items():
                 if name == "cam":
