@@ -137,12 +137,14 @@ def test_symmovcam_errors(tmp_path):
     seq = write_symmovcam(tmp_path)
     # an object matrix that is a proper rotation is not in the files' left-handed camera frame:
     # after the row flip it is a reflection, refused by the one rigid-transform check
-    poses = yaml.safe_load((seq / "poses" / "pose0050.yaml").read_text())
+    good = (seq / "poses" / "pose0050.yaml").read_text()
+    poses = yaml.safe_load(good)
     poses["bowl.002"]["matrix"] = np.eye(4).tolist()
     (seq / "poses" / "pose0050.yaml").write_text(yaml.safe_dump(poses))
     with pytest.raises(MvYcbFormatError, match=r"pose0050\.yaml 'bowl\.002' \(after the SymMovCam axis convention\) "
                                                r"must be a rigid transform .*det R = -1"):
         MvYcbDataset(tmp_path, frames=(50, 51))[0]
+    (seq / "poses" / "pose0050.yaml").write_text(good)
     (seq / "poses" / "pose0051.yaml").write_text("cam: [1, 2\n")
     with pytest.raises(MvYcbFormatError, match=r"pose0051\.yaml: malformed YAML"):
         MvYcbDataset(tmp_path, frames=(50, 51))[0]
