@@ -13,6 +13,9 @@ if ! ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0; then
 fi
 python3 -m pip install -q torch==2.13.0
 python3 -m pip install -q ".[test]"
+# the reference implementations (open3d, spconv) must be there: a parity test that cannot import
+# its reference fails here instead of skipping (tests/_references.py)
+export SDT6D_REQUIRE_REFERENCES=1
 # Warp's kernel cache lives in the repository, under the test run's control
 export WARP_CACHE_PATH="${WARP_CACHE_PATH:-$PWD/.warp_cache}"
 # run from tests/ so that the installed package, not the source tree, is imported

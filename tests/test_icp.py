@@ -5,6 +5,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from _references import reference
 
 from sdt6d_warp.icp import batched_icp
 
@@ -158,7 +159,7 @@ def test_agrees_with_open3d(device, method, correspondence):
     scene points within ~1e-8 m of equally near, seen in this data) the other way; one swapped
     correspondence moves the point-to-plane fixed point by up to ~0.01 degrees, hence the
     looser final bound."""
-    o3d = pytest.importorskip("open3d")
+    o3d = reference("open3d")
     rng = np.random.default_rng(2)
     model, model_normals = part(2500, rng)
     T_gt = world_poses(3, rng)

@@ -7,8 +7,9 @@ discovery, this engine lexicographically.
 """
 import pytest
 import torch
+from _references import reference
 
-spconv = pytest.importorskip("spconv.pytorch")
+spconv = reference("spconv.pytorch")
 
 from sdt6d_warp import sparse  # noqa: E402
 from sdt6d_warp.sparse import (SparseConv3d, SparseInverseConv3d, SparseSequential, SparseTensor,  # noqa: E402

@@ -10,6 +10,7 @@ import sys
 import numpy as np
 import pytest
 from sklearn.neighbors import NearestNeighbors
+from _references import reference
 
 from sdt6d_warp.hashmap import HashTableFullError
 from sdt6d_warp.tsdf import SparseTSDF, backproject, fuse_point_cloud
@@ -744,7 +745,7 @@ def test_backproject_and_fuse_point_cloud(scene, device):
 def test_agrees_with_open3d_voxel_block_grid(scene):
     """Every view updates every block in both (Open3D: the union of the views' blocks passed to
     each frame's integrate), so voxels present in both must hold the same TSDF and weight."""
-    o3d = pytest.importorskip("open3d")
+    o3d = reference("open3d")
     o3c = o3d.core
     Ks, Ts, depths = scene
     vol = SparseTSDF(VOXEL, max_blocks=8000, activation="band")
