@@ -1,6 +1,6 @@
 """Multi-view TSDF fusion: sdt6d_warp.tsdf against Open3D's VoxelBlockGrid, same views, same run.
 
-Scene: the demo's bin (sdt6d_warp.demo.build_bin_scene), 4 ray-cast views of 1280x1024, 2 mm
+Scene: the demo's bin (sdt6d_warp.data.bin_scene.build_bin_scene), 4 ray-cast views of 1280x1024, 2 mm
 voxels, blocks of 8^3, truncation 8 voxels. Timed region: one integrate_views call (block
 allocation included; the volume is reset, outside the timed region, between repetitions, and its
 buffers are reused, as Open3D's grid is emptied between its repetitions);
@@ -27,7 +27,7 @@ import warp as wp
 
 from sdt6d_warp import _arrays
 from sdt6d_warp.data.render import MeshScene, render_depth
-from sdt6d_warp.demo import build_bin_scene, ring_cameras
+from sdt6d_warp.data.bin_scene import build_bin_scene, ring_cameras
 from sdt6d_warp.tsdf import SparseTSDF
 from _common import cpu_name, device_name  # noqa: E402
 

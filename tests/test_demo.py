@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from sdt6d_warp.cli import main
-from sdt6d_warp.demo import build_bin_scene
+from sdt6d_warp.data.bin_scene import build_bin_scene
 
 
 def test_demo_writes_a_surface_on_the_scene(tmp_path, device, capsys):
@@ -40,3 +40,31 @@ def test_demo_writes_a_surface_on_the_scene(tmp_path, device, capsys):
         rgb = np.asarray(im.convert("RGB"))
     right = rgb[:, rgb.shape[1] // 2:]
     assert (right.std(axis=2) > 10).mean() > 0.05  # the surface rendering is there, in colour
+
+
+def test_scene_builders_live_in_the_data_package():
+    # the benchmarks and tests take the bin scene and cameras from sdt6d_warp.data.bin_scene,
+    # never from the demo command
+    import ast
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parent.parent
+    for path in [*root.glob("benchmarks/*.py"), *root.glob("tests/*.py")]:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                assert node.module != "sdt6d_warp.demo", f"{path.name} imports from sdt6d_warp.demo"
+            elif isinstance(node, ast.Import):
+                assert all(a.name != "sdt6d_warp.demo" for a in node.names), f"{path.name} imports sdt6d_warp.demo"
+
+
+def test_ring_cameras_look_at_the_bin():
+    from sdt6d_warp.data.bin_scene import ring_cameras
+
+    Ks, Ts = ring_cameras(5, 320, 240)
+    target = np.array([0.0, 0.0, 0.03, 1.0])  # a point above the bin's floor centre
+    for K, T in zip(Ks, Ts):
+        np.testing.assert_allclose(T[:3, :3] @ T[:3, :3].T, np.eye(3), atol=1e-12)
+        p = T @ target
+        uv = (K @ p[:3])[:2] / p[2]
+        assert p[2] > 0
+        np.testing.assert_allclose(uv, [(320 - 1) / 2, (240 - 1) / 2], atol=1e-9)  # on the optical axis
