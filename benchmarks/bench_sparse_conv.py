@@ -26,8 +26,9 @@ import numpy as np
 import torch
 
 from sdt6d_warp import _arrays
-from sdt6d_warp.sparse import functional
-from sdt6d_warp.sparse.functional import ALGORITHMS, TILE_M, _tile_tables, sparse_conv
+from sdt6d_warp.sparse import conv_config
+from sdt6d_warp.sparse.conv_tiles import tile_tables
+from sdt6d_warp.sparse.functional import ALGORITHMS, sparse_conv
 from sdt6d_warp.sparse.kernel_map import build_subm_map
 from _common import device_name  # noqa: E402
 
@@ -191,9 +192,10 @@ def run_scene(name, coords, args, device, anchors, rows):
     kmap = build_subm_map(indices, shape, 1, 3)
     pl = kmap.pairs(positions=True)
     pairs_per_site = pl.offsets[-1] / max(1, n)
-    _, tile_mask, _ = _tile_tables(kmap, kmap.nbr_out)
+    tile_m = conv_config.current().tile_m
+    _, tile_mask, _ = tile_tables(kmap, kmap.nbr_out, tile_m)
     print(f"\n## {name}: {n} voxels, grid {shape}, {pairs_per_site:.2f} neighbours per voxel (k=3); "
-          f"warp_tiles runs {float(tile_mask.float().mean()) * 27:.2f} of 27 offsets per {TILE_M}-row tile")
+          f"warp_tiles runs {float(tile_mask.float().mean()) * 27:.2f} of 27 offsets per {tile_m}-row tile")
     w_, r_ = args.warmup, args.reps
     t_map = timed(lambda: build_subm_map(indices, shape, 1, 3), device, w_, r_)
     t_pairs = timed(lambda: build_subm_map(indices, shape, 1, 3).pairs(), device, w_, r_)
@@ -249,8 +251,8 @@ def run_scene(name, coords, args, device, anchors, rows):
                     return sparse_conv(x, w, b, m, algo=algo)
                 label = f"sdt6d-warp {algo}"
                 if cfg is not None:  # tile rows x threads per block (x input-channel step) of warp_tiles
-                    functional.TILE_M, functional.TILE_BLOCK_DIM = cfg[0], cfg[1]
-                    functional.TILE_K_MAX = cfg[2] if len(cfg) > 2 else 32
+                    conv_config.configure(tile_m=cfg[0], tile_block_dim=cfg[1],
+                                          tile_k_max=cfg[2] if len(cfg) > 2 else 32)
                     label += " " + "x".join(map(str, cfg))
                 record(label, fwd, fwd_bwd, rebuilt)
 

@@ -149,12 +149,15 @@ def test_unaligned_features(device, algo):
 
 
 @pytest.mark.parametrize("strided", [False, True])
-def test_offset_loop_chunks_and_wide_rows(device, strided, monkeypatch):
+def test_offset_loop_chunks_and_wide_rows(device, strided):
     # 16-row chunks: every offset is cut into many pieces (the CPU offset loop runs chunk by chunk);
     # 64 and 128 float32 channels take the 256-byte gather words and 64-lane scatter vectors
-    from sdt6d_warp.sparse import functional
-    monkeypatch.setattr(functional, "CPU_CHUNK_MIN_ROWS", 16)
-    monkeypatch.setattr(functional, "CPU_CHUNK_BYTES", 16 * 128 * 4)
+    from sdt6d_warp.sparse.conv_config import configured
+    with configured(cpu_chunk_min_rows=16, cpu_chunk_bytes=16 * 128 * 4):
+        _check_offset_loop_chunks(device, strided)
+
+
+def _check_offset_loop_chunks(device, strided):
     shape = [12, 12, 12]
     idx = _sites(21, shape=shape, density=0.2)
     if strided:
@@ -166,6 +169,9 @@ def test_offset_loop_chunks_and_wide_rows(device, strided, monkeypatch):
     assert kmap.pairs().offsets[-1] > 20 * 16  # many chunks
     _check_against_dense(device, "offset_loop", idx, kmap, conv, cin=64, cout=128, dtype=torch.float32)
     _check_against_dense(device, "offset_loop", idx, kmap, conv, cin=128, cout=64, dtype=torch.float32)
+    if device == "cpu":  # the pieces of 16-row chunks are the map's, in its explicit cache
+        rows = {key[1] for key in kmap.cache if key[0] == "offset_loop"}
+        assert rows == {16}
 
 
 @pytest.mark.parametrize("algo", ALGORITHMS)
@@ -345,3 +351,24 @@ def test_sparse_tensor_rejects_sites_off_the_grid(device, bad_row, got):
     # the corners of the grid itself are accepted
     ok = SparseTensor(feats[:2], idx[:2], SHAPE, BATCH)
     assert len(ok) == 2
+
+
+
+def test_conv_config_is_explicit_and_validated():
+    from sdt6d_warp.sparse import conv_config
+    from sdt6d_warp.sparse.functional import default_algo, set_default_algo
+
+    cpu = torch.device("cpu")
+    assert default_algo(cpu) == "offset_loop"
+    with conv_config.configured(default_algo={"cpu": "im2col"}, tile_m=32) as cfg:
+        assert default_algo(cpu) == "im2col" and cfg.tile_m == 32 and cfg.default_algo["cuda"] == "gather_mm"
+    assert default_algo(cpu) == "offset_loop" and conv_config.current().tile_m == 64  # restored
+    for bad in ({"cpu_chunk_bytes": 0}, {"tile_k_max": 24}, {"default_algo": {"cpu": "fast"}}, {"chunk": 1}):
+        with pytest.raises(ValueError):
+            conv_config.configure(**bad)
+    assert conv_config.current() == conv_config.ConvConfig()  # a refused change changes nothing
+    set_default_algo("gather_mm", "cpu")
+    try:
+        assert default_algo(cpu) == "gather_mm"
+    finally:
+        set_default_algo("offset_loop", "cpu")

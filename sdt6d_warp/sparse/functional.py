@@ -7,19 +7,20 @@ For a map with neighbour table nbr_out [N_out, K] and weights W (spconv's KRSC l
   wgrad    dW_k  = sum_o X[nbr_out[o, k]]^T dY[o]         (gather-gather)
 An inverse conv runs the same three formulas with nbr_out and nbr_in swapped.
 
-Algorithms (same results up to float rounding order; pick with `algo=` or set_default_algo):
+Algorithms (same results up to float rounding order; pick with `algo=` or set_default_algo;
+their tuning sizes are conv_config.CONV_CONFIG's):
   gather_mm    the map's pairs grouped by offset: one Warp gather of all pair rows, one torch
                matmul per offset over exactly that offset's pairs, one Warp reduction per site
                (few launches, large buffers: the CUDA default).
   offset_loop  spconv's "Native" dataflow: per offset, gather its pairs, matmul, scatter-add into
                the outputs (distinct within an offset, so no atomics). On the CPU (its default)
-               the output rows are cut into chunks of about CPU_CHUNK_BYTES and all offsets run
+               the output rows are cut into chunks of about cpu_chunk_bytes and all offsets run
                over one chunk before the next, through buffers of one piece, so that rows stay
                in the L2 cache; Warp launches are recorded once and replayed per piece.
   im2col       output-major: Warp builds [rows, K*Cin] (zeros where an offset is empty) in
                chunks, one torch matmul per chunk against W reshaped; no reduction step, but it
                multiplies the empty offsets too.
-  warp_tiles   fused implicit GEMM in Warp tiles (kernels/sparse_tiles.py): rows gathered
+  warp_tiles   (conv_tiles.py) fused implicit GEMM in Warp tiles (kernels/sparse_tiles.py): rows gathered
                straight into tiles, products accumulated in float32 tiles, offsets empty for a
                whole tile skipped; dgrad the same on the transposed map, wgrad by a tile kernel
                over (offset, channel tiles, row-tile splits) whose partial sums are added in
@@ -39,33 +40,21 @@ from torch.amp import custom_bwd, custom_fwd
 
 from .. import _arrays
 from ..kernels import sparse_conv as K
+from . import conv_config
+from .conv_config import ALGORITHMS
+from .conv_tiles import accum_dtype, backward_warp_tiles, forward_warp_tiles
 from .kernel_map import KernelMap
 
-ALGORITHMS = ("gather_mm", "offset_loop", "im2col", "warp_tiles")
-_DEFAULT_ALGO = {"cpu": "offset_loop", "cuda": "gather_mm"}
-# rows of an im2col chunk are capped so one chunk stays near this many bytes
-IM2COL_CHUNK_BYTES = 1 << 27
-# output rows of one offset_loop chunk on the CPU: about this many bytes of rows (a chunk's
-# outputs, inputs and buffers fit the L2 cache together), and no fewer rows than the minimum
-# (host cost per piece)
-CPU_CHUNK_BYTES = 1 << 19
-CPU_CHUNK_MIN_ROWS = 256
-
-
 def set_default_algo(algo: str, device_type: str | None = None) -> None:
-    """Choose the algorithm used when a call passes algo=None ('cpu', 'cuda' or both)."""
+    """Choose the algorithm used when a call passes algo=None ('cpu', 'cuda' or both); the same
+    as conv_config.configure(default_algo=...)."""
     if algo not in ALGORITHMS:
         raise ValueError(f"algo must be one of {ALGORITHMS}, got {algo!r}")
-    for d in ([device_type] if device_type else ["cpu", "cuda"]):
-        _DEFAULT_ALGO[d] = algo
+    conv_config.configure(default_algo={d: algo for d in ([device_type] if device_type else ["cpu", "cuda"])})
 
 
 def default_algo(device: torch.device) -> str:
-    return _DEFAULT_ALGO["cuda" if device.type == "cuda" else "cpu"]
-
-
-def _accum_dtype(dtype: torch.dtype) -> torch.dtype:
-    return torch.float64 if dtype == torch.float64 else torch.float32
+    return conv_config.current().default_algo["cuda" if device.type == "cuda" else "cpu"]
 
 
 def _word_size(*tensors: torch.Tensor, largest: int = 256) -> int:
@@ -154,7 +143,7 @@ def im2col(x: torch.Tensor, nbr: torch.Tensor, row0: int, rows: int) -> torch.Te
 
 def reduce_pairs(products: torch.Tensor, pos: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
     """out[o] = bias + sum_k products[pos[o, k]] in offset order, in the accumulation dtype."""
-    acc = _accum_dtype(products.dtype)
+    acc = accum_dtype(products.dtype)
     n, c = pos.shape[0], products.shape[1]
     out = torch.empty((n, c), dtype=acc, device=products.device)
     if out.numel():
@@ -294,7 +283,7 @@ def _pieces(side, centre: int, row_bytes: int, device: torch.device) -> tuple[li
     most pairs in one piece (the buffer rows).
 
     On CUDA a piece is a whole offset. On the CPU the map's output rows are cut into chunks of
-    about CPU_CHUNK_BYTES of rows and every offset runs over one chunk before the next chunk
+    about cpu_chunk_bytes of rows and every offset runs over one chunk before the next chunk
     starts (each offset's pairs are sorted by output row, so a chunk is a contiguous run of
     them): the buffers, the output rows the chunk adds into and, for sites in lexicographic
     order, the input rows it reads stay in the L2 cache, where sweeping whole offsets streamed
@@ -306,23 +295,24 @@ def _pieces(side, centre: int, row_bytes: int, device: torch.device) -> tuple[li
     if device.type == "cuda" or not segments:
         return segments, max((e - s for _, s, e in segments), default=0)
     n_out = side.kmap.num_out
-    rows = max(CPU_CHUNK_MIN_ROWS, CPU_CHUNK_BYTES // max(1, row_bytes))
-    cache = side.kmap.__dict__.setdefault("_offset_loop_pieces", {})
-    if (rows, centre) not in cache:
+    cfg = conv_config.current()
+    rows = max(cfg.cpu_chunk_min_rows, cfg.cpu_chunk_bytes // max(1, row_bytes))
+    cache, key = side.kmap.cache, ("offset_loop", rows, centre)  # the map's own pieces
+    if key not in cache:
         pair_out = side.kmap.pairs().pair_out  # output rows, ascending within each offset
         starts = torch.arange(0, n_out + rows, rows, dtype=torch.int32, device=pair_out.device).clamp_(max=n_out)
         cuts = torch.stack([torch.searchsorted(pair_out[s:e], starts) + s for _, s, e in segments]).tolist()
         pieces = [(k, cut[c], cut[c + 1]) for c in range(len(starts) - 1)
                   for (k, _, _), cut in zip(segments, cuts) if cut[c + 1] > cut[c]]
-        cache[(rows, centre)] = pieces, max(e - s for _, s, e in pieces)
-    return cache[(rows, centre)]
+        cache[key] = pieces, max(e - s for _, s, e in pieces)
+    return cache[key]
 
 
 def _forward_offset_loop(x, w3, bias, side):
     cout, kv, cin = w3.shape
     w_fwd = w3.permute(1, 2, 0).contiguous()
     centre = kv // 2 if side.subm else -1
-    acc_dtype = _accum_dtype(x.dtype)
+    acc_dtype = accum_dtype(x.dtype)
     # the submanifold centre offset is the identity: no gather, no scatter, the bias added in
     # the same pass
     if centre >= 0 and x.dtype == acc_dtype:
@@ -352,7 +342,7 @@ def _forward_offset_loop(x, w3, bias, side):
 
 def _backward_offset_loop(x, w3, g, side, need_dx, need_dw):
     cout, kv, cin = w3.shape
-    acc_dtype = _accum_dtype(x.dtype)
+    acc_dtype = accum_dtype(x.dtype)
     w_bwd = w3.permute(1, 0, 2).contiguous()
     centre = kv // 2 if side.subm else -1
     dw = torch.zeros((kv, cin, cout), dtype=x.dtype, device=x.device) if need_dw else None
@@ -394,7 +384,7 @@ def _backward_offset_loop(x, w3, g, side, need_dx, need_dw):
 
 
 def _chunk_rows(cols: int, element_size: int) -> int:
-    return max(1, IM2COL_CHUNK_BYTES // max(1, cols * element_size))
+    return max(1, conv_config.current().im2col_chunk_bytes // max(1, cols * element_size))
 
 
 def _forward_im2col(x, w3, bias, side):
@@ -434,111 +424,10 @@ def _backward_im2col(x, w3, g, side, need_dx, need_dw):
     return dx, dw
 
 
-# warp_tiles kernel shape: output rows per thread block, threads per block, and the largest
-# input-channel step per tile product (output channels per block: 16, 32 or 64)
-TILE_M = 64
-TILE_BLOCK_DIM = 128
-TILE_K_MAX = 32
-
-
-def _tile_tables(kmap: KernelMap, nbr: torch.Tensor):
-    """Rows sorted by neighbour pattern for the warp_tiles kernel, all padded to whole tiles:
-    (nbr_t [K, rows] of the sorted rows, mask [tiles, K] of offsets with any neighbour,
-    out_rows [rows] the output row of each sorted row, -1 for padding)."""
-    cache = kmap.__dict__.setdefault("_tile_tables", {})
-    key = (nbr.data_ptr(), TILE_M)
-    if key not in cache:
-        n, kv = nbr.shape
-        tiles = -(-n // TILE_M)
-        valid = nbr >= 0
-        if kv <= 62:  # a pattern fits one int64: sort by it (stable, so ties keep site order)
-            bits = (valid.long() << torch.arange(kv, device=nbr.device)).sum(1)
-            order = torch.sort(bits, stable=True).indices.int()
-        else:
-            order = torch.arange(n, dtype=torch.int32, device=nbr.device)
-        out_rows = torch.full((tiles * TILE_M,), -1, dtype=torch.int32, device=nbr.device)
-        out_rows[:n] = order
-        padded = torch.full((tiles * TILE_M, kv), -1, dtype=torch.int32, device=nbr.device)
-        padded[:n] = nbr[order.long()]
-        mask = (padded.view(tiles, TILE_M, kv) >= 0).any(1).to(torch.int32).contiguous()
-        cache[key] = (padded.t().contiguous(), mask, out_rows)
-    return cache[key]
-
-
-def _tile_size(channels: int) -> int:
-    return 64 if channels > 32 else (32 if channels > 16 else 16)
-
-
-def implicit_gemm(x: torch.Tensor, w: torch.Tensor, kmap: KernelMap, nbr: torch.Tensor) -> torch.Tensor:
-    """Y[o] = sum_k x[nbr[o, k]] w[k] by the fused Warp tile kernel; w is [K, Cin, Cout]."""
-    from ..kernels import sparse_tiles
-
-    n, cout = nbr.shape[0], w.shape[2]
-    acc = _accum_dtype(x.dtype)
-    out = torch.empty((n, cout), dtype=acc, device=x.device)
-    if n == 0:
-        return out
-    nbr_t, mask, out_rows = _tile_tables(kmap, nbr)
-    tile_n, tile_k = _tile_size(cout), min(TILE_K_MAX, _tile_size(x.shape[1]))
-    kernel = sparse_tiles.implicit_gemm_kernel(TILE_M, tile_n, tile_k, wp.float64 if acc == torch.float64 else wp.float32)
-    device = _arrays.device_of(x)
-    with _arrays.torch_stream(device, x):
-        wp.launch_tiled(kernel, dim=(mask.shape[0], -(-cout // tile_n)),
-                        inputs=[wp.from_torch(x.detach()), wp.from_torch(w.detach()), wp.from_torch(nbr_t),
-                                wp.from_torch(mask), wp.from_torch(out_rows)],
-                        outputs=[wp.from_torch(out)], block_dim=TILE_BLOCK_DIM, device=device)
-    return out
-
-
-TILE_WGRAD_BLOCKS = 512  # thread blocks the wgrad kernel aims for (by splitting the row tiles)
-
-
-def implicit_wgrad(x: torch.Tensor, g: torch.Tensor, kmap: KernelMap, nbr: torch.Tensor) -> torch.Tensor:
-    """dW [K, Cin, Cout] = sum_o x[nbr[o, k]]^T g[o] by the Warp tile kernel."""
-    from ..kernels import sparse_tiles
-
-    kv, cin, cout = nbr.shape[1], x.shape[1], g.shape[1]
-    acc = _accum_dtype(x.dtype)
-    if nbr.shape[0] == 0:
-        return torch.zeros((kv, cin, cout), dtype=acc, device=x.device)
-    nbr_t, mask, out_rows = _tile_tables(kmap, nbr)
-    tile_n, tile_k = _tile_size(cout), min(TILE_K_MAX, _tile_size(cin))
-    channel_tiles = -(-cin // tile_k) * -(-cout // tile_n)
-    tiles = mask.shape[0]
-    device = _arrays.device_of(x)
-    splits = max(1, min(tiles, -(-TILE_WGRAD_BLOCKS // (kv * channel_tiles))))
-    per_split = -(-tiles // splits)
-    splits = -(-tiles // per_split)
-    partial = torch.empty((splits, kv, cin, cout), dtype=acc, device=x.device)
-    kernel = sparse_tiles.wgrad_kernel(TILE_M, tile_n, tile_k, wp.float64 if acc == torch.float64 else wp.float32)
-    with _arrays.torch_stream(device, x):
-        wp.launch_tiled(kernel, dim=(kv, channel_tiles, splits),
-                        inputs=[wp.from_torch(x.detach()), wp.from_torch(g.detach()), wp.from_torch(nbr_t),
-                                wp.from_torch(mask), wp.from_torch(out_rows), per_split],
-                        outputs=[wp.from_torch(partial)], block_dim=TILE_BLOCK_DIM, device=device)
-    return partial.sum(0) if splits > 1 else partial[0]
-
-
-def _forward_warp_tiles(x, w3, bias, side):
-    out = implicit_gemm(x, w3.permute(1, 2, 0).contiguous(), side.kmap, side.nbr_fwd)
-    if bias is not None:
-        out += bias.detach().to(out.dtype)
-    return out.to(x.dtype)
-
-
-def _backward_warp_tiles(x, w3, g, side, need_dx, need_dw):
-    dx = dw = None
-    if need_dx:
-        dx = implicit_gemm(g, w3.permute(1, 0, 2).contiguous(), side.kmap, side.nbr_bwd).to(x.dtype)
-    if need_dw:
-        dw = implicit_wgrad(x, g, side.kmap, side.nbr_fwd)
-    return dx, dw
-
-
 _FORWARD = {"gather_mm": _forward_gather_mm, "offset_loop": _forward_offset_loop, "im2col": _forward_im2col,
-            "warp_tiles": _forward_warp_tiles}
+            "warp_tiles": forward_warp_tiles}
 _BACKWARD = {"gather_mm": _backward_gather_mm, "offset_loop": _backward_offset_loop, "im2col": _backward_im2col,
-             "warp_tiles": _backward_warp_tiles}
+             "warp_tiles": backward_warp_tiles}
 
 
 class SparseConvFunction(torch.autograd.Function):
@@ -569,7 +458,7 @@ class SparseConvFunction(torch.autograd.Function):
                 dw = dw.permute(2, 0, 1).reshape(weight.shape).to(weight.dtype)
             db = None
             if need_db and ctx.has_bias:
-                db = g.sum(0, dtype=_accum_dtype(g.dtype)).to(ctx.bias_dtype)
+                db = g.sum(0, dtype=accum_dtype(g.dtype)).to(ctx.bias_dtype)
         return dx, dw, db, None, None, None
 
 

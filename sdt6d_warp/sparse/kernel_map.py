@@ -93,6 +93,10 @@ class KernelMap:
     in_voxel_size: Any = None
     in_origin: Any = None
     _pairs: PairList | None = field(default=None, repr=False)
+    # tables the convolution algorithms derive from this map on first use (the offset loop's
+    # pieces, warp_tiles' sorted rows), keyed by (algorithm, its parameters); they live and die
+    # with the map, so a cached map never recomputes them
+    cache: dict = field(default_factory=dict, repr=False)
 
     @property
     def kernel_volume(self) -> int:
