@@ -1,13 +1,16 @@
 """Multi-view TSDF fusion: sdt6d_warp.tsdf against Open3D's VoxelBlockGrid, same views, same run.
 
 Scene: the demo's bin (sdt6d_warp.data.bin_scene.build_bin_scene), 4 ray-cast views of 1280x1024, 2 mm
-voxels, blocks of 8^3, truncation 8 voxels. Timed region: one integrate_views call (block
-allocation included; the volume is reset, outside the timed region, between repetitions, and its
-buffers are reused, as Open3D's grid is emptied between its repetitions);
-depth images already on the device (host->device copy excluded). Open3D runs the same views frame
-by frame (compute_unique_block_coordinates + integrate, its documented loop, pixel stride 4 in its
-activation). Like with like: this module with band activation at pixel stride 4; surface
-activation (the paper's I(b)) at stride 1 is reported beside it.
+voxels, blocks of 8^3, truncation 8 voxels. Timed region: fusing the 4 views (block allocation
+included; the volume is reset, outside the timed region, between repetitions, and its buffers
+are reused, as Open3D's grid is emptied between its repetitions); depth images already on the
+device (host->device copy excluded). Open3D runs the views frame by frame
+(compute_unique_block_coordinates + integrate, its documented loop, pixel stride 4 in its
+activation), each view updating only the blocks it touches. Like with like is therefore this
+module's `integrate` called once per view (Open3D's semantics), band activation at pixel stride
+4: the ratio is taken from that row. `integrate_views` (the paper's semantics: every active block
+updated with every view, in one launch) does different work and is a separate row, as is
+surface activation (the paper's I(b)) at stride 1.
 
 With --device cuda:N the same rows run on the GPU, plus an IPD-sized case (one 2064x1544 and
 three 3840x2160 views, about 28 MP) rendered from the same scene. CUDA times are taken with
@@ -26,8 +29,8 @@ import numpy as np
 import warp as wp
 
 from sdt6d_warp import _arrays
-from sdt6d_warp.data.render import MeshScene, render_depth
 from sdt6d_warp.data.bin_scene import build_bin_scene, ring_cameras
+from sdt6d_warp.data.render import MeshScene, render_depth
 from sdt6d_warp.tsdf import SparseTSDF
 from _common import cpu_name, device_name  # noqa: E402
 
@@ -66,18 +69,24 @@ def time_calls(fn, reps: int, sync=None, warmup: int = 2, before=None):
     return statistics.median(wall), statistics.median(cpu)
 
 
-def bench_ours(depths, Ks, Ts, device, activation, stride, reps, max_blocks=1 << 16):
-    vol = SparseTSDF(VOXEL, block_resolution=8, trunc_voxels=8.0, max_blocks=max_blocks, device=device,
+def bench_ours(depths, Ks, Ts, device, activation, stride, reps, per_view=False, blocks=1 << 16):
+    # room for every block from the start, so that no timed call grows the table
+    vol = SparseTSDF(VOXEL, block_resolution=8, trunc_voxels=8.0, initial_blocks=blocks, device=device,
                      activation=activation, pixel_stride=stride)
     if device == "cpu":
+        views = list(depths)
         images = np.stack(depths) if len({d.shape for d in depths}) == 1 else depths
     else:
-        images = [wp.array(d, dtype=wp.float32, device=device) for d in depths]
+        views = images = [wp.array(d, dtype=wp.float32, device=device) for d in depths]
         if len({d.shape for d in depths}) == 1:
             images = wp.array(np.stack(depths), dtype=wp.float32, device=device)
 
     def run():
-        vol.integrate_views(images, Ks, Ts, depth_scale=1.0, depth_max=3.0)
+        if per_view:  # Open3D's semantics: each view updates only the blocks it touches
+            for img, K, T in zip(views, Ks, Ts):
+                vol.integrate(img, K, T, depth_scale=1.0, depth_max=3.0)
+        else:
+            vol.integrate_views(images, Ks, Ts, depth_scale=1.0, depth_max=3.0)
 
     sync = None if device == "cpu" else (lambda: wp.synchronize_device(device))
     wall, cpu = time_calls(run, reps, sync, before=vol.reset)
@@ -142,9 +151,11 @@ def main():
     def row(name, wall, cpu, blocks):
         print(f"{name:<58s} {wall * 1e3:9.1f} {cpu * 1e3:9.1f} {blocks:7d}", flush=True)
 
-    ours_band = bench_ours(depths, Ks, Ts, "cpu", "band", 4, args.reps)
-    row("sdt6d_warp.tsdf CPU, band, pixel stride 4", *ours_band)
-    row("sdt6d_warp.tsdf CPU, surface, pixel stride 1", *bench_ours(depths, Ks, Ts, "cpu", "surface", 1, args.reps))
+    ours_band = bench_ours(depths, Ks, Ts, "cpu", "band", 4, args.reps, per_view=True)
+    row("sdt6d_warp.tsdf CPU, integrate per view, band, stride 4", *ours_band)
+    row("sdt6d_warp.tsdf CPU, integrate_views, band, stride 4", *bench_ours(depths, Ks, Ts, "cpu", "band", 4, args.reps))
+    row("sdt6d_warp.tsdf CPU, integrate_views, surface, stride 1",
+        *bench_ours(depths, Ks, Ts, "cpu", "surface", 1, args.reps))
     try:
         import open3d  # noqa: F401
     except Exception as exc:  # noqa: BLE001 - any import failure means no anchor
@@ -152,21 +163,25 @@ def main():
     else:
         wall, cpu, blocks = bench_open3d(depths, Ks, Ts, args.reps)
         row(f"Open3D {open3d.__version__} VoxelBlockGrid CPU, band, stride 4", wall, cpu, blocks)
-        print(f"  ratio sdt6d_warp / Open3D (band, stride 4): wall {ours_band[0] / wall:.2f}, "
-              f"cpu time {ours_band[1] / cpu:.2f}")
+        print(f"  ratio sdt6d_warp integrate per view / Open3D (band, stride 4, same semantics): "
+              f"wall {ours_band[0] / wall:.2f}, cpu time {ours_band[1] / cpu:.2f}")
 
     if device.startswith("cuda"):
         name = device_name(device)
-        row(f"sdt6d_warp.tsdf {name}, band, stride 4", *bench_ours(depths, Ks, Ts, device, "band", 4, args.reps))
-        row(f"sdt6d_warp.tsdf {name}, surface, stride 1", *bench_ours(depths, Ks, Ts, device, "surface", 1, args.reps))
+        row(f"sdt6d_warp.tsdf {name}, integrate per view, band, stride 4",
+            *bench_ours(depths, Ks, Ts, device, "band", 4, args.reps, per_view=True))
+        row(f"sdt6d_warp.tsdf {name}, integrate_views, band, stride 4",
+            *bench_ours(depths, Ks, Ts, device, "band", 4, args.reps))
+        row(f"sdt6d_warp.tsdf {name}, integrate_views, surface, stride 1",
+            *bench_ours(depths, Ks, Ts, device, "surface", 1, args.reps))
         if not args.no_ipd:
             ipd_sizes = [(2064, 1544)] + [(3840, 2160)] * 3
             ipd_depths, ipd_K, ipd_T = render_views(ipd_sizes, device=device)
             mp = sum(w * h for w, h in ipd_sizes) / 1e6
             print(f"IPD-sized: one 2064x1544 + three 3840x2160 views ({mp:.1f} MP), same scene")
-            row(f"sdt6d_warp.tsdf {name}, IPD-sized, band, stride 4",
+            row(f"sdt6d_warp.tsdf {name}, IPD-sized, integrate_views, band, stride 4",
                 *bench_ours(ipd_depths, ipd_K, ipd_T, device, "band", 4, args.reps))
-            row(f"sdt6d_warp.tsdf {name}, IPD-sized, surface, stride 1",
+            row(f"sdt6d_warp.tsdf {name}, IPD-sized, integrate_views, surface, stride 1",
                 *bench_ours(ipd_depths, ipd_K, ipd_T, device, "surface", 1, args.reps))
 
 
