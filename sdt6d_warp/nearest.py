@@ -13,7 +13,8 @@ far. SDT-6D needs this for its targets: the RoI heatmap target exp(-d^2 / sigma_
 per-voxel object assignment of the pose head's votes (paper Sec. 3.4, 3.6). Such targets are
 only non-zero near a surface, so the query takes `max_distance`: points farther than that are
 not searched for, and a query with nothing within max_distance (inclusive) gets index -1,
-instance -1 and distance inf. A bounded radius is also what keeps the query fast: the search
+instance -1 and distance inf. Queries must be finite (a NaN query raises, as a NaN model point
+does). A bounded radius is also what keeps the query fast: the search
 stops at the radius instead of crossing the scene. Poses are model -> world (rigid).
 
 Arrays in follow sdt6d_warp._arrays (numpy, Warp or torch; the device follows the inputs) and
@@ -29,6 +30,7 @@ import warp as wp
 
 from . import _arrays
 from .kernels import nearest as K
+from .rigid import check_rigid
 
 _INT_MAX = 2**31 - 1
 
@@ -142,6 +144,7 @@ class PointGridIndex:
         (index into the indexed points or -1, distance or inf), as the kind of `queries`."""
         kind = _arrays.array_kind(queries)
         q = as_points(queries, self.device, "queries")
+        check_finite_points(q, "queries", self.device)
         qg = _arrays.to_warp(query_group, wp.int32, self.device, "query_group", shape=(q.shape[0],))
         check_int_range(qg, 0, self.num_groups - 1, "query_group", self.device)
         max_d2 = _max_d2(max_distance)
@@ -177,6 +180,18 @@ def as_points(x: Any, device: str, name: str, count: int | None = None) -> wp.ar
     return _arrays.to_warp(x, wp.vec3, device, name, shape=(count, 3))
 
 
+def check_finite_points(points: wp.array, name: str, device: str) -> None:
+    """Raise ValueError when a point has a NaN or infinite coordinate (one host read): a NaN
+    query would otherwise come back as 'nothing within max_distance', a wrong answer that
+    looks like a right one."""
+    if points.shape[0]:
+        count = wp.zeros(1, dtype=wp.int32, device=device)
+        wp.launch(K.count_non_finite_kernel, dim=points.shape[0], inputs=[points], outputs=[count], device=device)
+        bad = int(count.numpy()[0])
+        if bad:
+            raise ValueError(f"{name}: {bad} points with non-finite coordinates")
+
+
 def _max_d2(max_distance: float) -> float:
     d = float(max_distance)
     if math.isnan(d) or d < 0:
@@ -204,26 +219,6 @@ def check_int_range(values: wp.array, lo: int, hi: int, name: str, device: str) 
         vmin, vmax = int_range(values, device)
         if vmin < lo or vmax > hi:
             raise ValueError(f"{name} must lie in {lo}..{hi}, got values in {vmin}..{vmax}")
-
-
-def rigid_poses(poses: Any, name: str, count: int | None = None, atol: float = 1e-4) -> np.ndarray:
-    """Validate (B, 4, 4) rigid transforms on the host; returns them as float64 numpy."""
-    T = np.asarray(_arrays.to_numpy(poses), dtype=np.float64)
-    if T.ndim != 3 or T.shape[1:] != (4, 4) or (count is not None and T.shape[0] != count):
-        want = f"({count if count is not None else 'B'}, 4, 4)"
-        raise ValueError(f"{name} must have shape {want}, got {T.shape}")
-    if not np.isfinite(T).all():
-        raise ValueError(f"{name} contains non-finite values")
-    R = T[:, :3, :3]
-    err_orth = np.abs(np.einsum("bji,bjk->bik", R, R) - np.eye(3)).max(initial=0.0)
-    err_row = np.abs(T[:, 3] - np.array([0.0, 0.0, 0.0, 1.0])).max(initial=0.0)
-    det_ok = (np.linalg.det(R) > 0).all() if len(T) else True
-    if err_orth > atol or err_row > atol or not det_ok:
-        raise ValueError(
-            f"{name} must be rigid transforms (orthonormal rotation with det +1, last row 0 0 0 1); "
-            f"worst |R^T R - I| = {err_orth:.2e}, worst last-row error = {err_row:.2e}"
-        )
-    return T
 
 
 def index_models(model_points: Any, model_batch: Any, instance_model: Any, num_instances: int, device: str,
@@ -284,8 +279,9 @@ def nearest_surface(
         query_points, model_points, model_batch, poses, instance_model, query_batch, instance_sample,
         name="nearest_surface inputs"))
     q = as_points(query_points, device, "query_points")
+    check_finite_points(q, "query_points", device)
     n = q.shape[0]
-    T = rigid_poses(poses, "poses")
+    T = check_rigid(poses, "poses", stack=True)
     B = T.shape[0]
     model_index, inst_model = index_models(model_points, model_batch, instance_model, B, device, model_index)
     # instances grouped by sample, ascending within a sample (tie order)

@@ -142,18 +142,22 @@ def test_unaligned_features(device, algo):
     assert unaligned.data_ptr() % 16 != 0
     w = torch.randn(8, 3, 3, 3, 16, generator=g).to(device)
     b = torch.randn(8, generator=g).to(device)
-    # (BLAS may pick another kernel for an unaligned operand, so equal to rounding, not bitwise)
-    torch.testing.assert_close(sparse_conv(unaligned, w, b, kmap, algo=algo),
-                               sparse_conv(unaligned.clone(), w, b, kmap, algo=algo), atol=1e-5, rtol=1e-5)
+    # against the dense conv3d of the densified input, in float64 on the CPU
+    x64, w64, b64 = unaligned.cpu().double(), w.cpu().double(), b.cpu().double()
+    ref = _at(F.conv3d(_dense(x64, idx.cpu(), SHAPE), w64.permute(0, 4, 1, 2, 3), b64, padding=1), idx.cpu())
+    torch.testing.assert_close(sparse_conv(unaligned, w, b, kmap, algo=algo).cpu().double(), ref, atol=1e-4, rtol=1e-4)
 
 
 @pytest.mark.parametrize("strided", [False, True])
-def test_offset_loop_chunks_and_wide_rows(device, strided, monkeypatch):
+def test_offset_loop_chunks_and_wide_rows(device, strided):
     # 16-row chunks: every offset is cut into many pieces (the CPU offset loop runs chunk by chunk);
     # 64 and 128 float32 channels take the 256-byte gather words and 64-lane scatter vectors
-    from sdt6d_warp.sparse import functional
-    monkeypatch.setattr(functional, "CPU_CHUNK_MIN_ROWS", 16)
-    monkeypatch.setattr(functional, "CPU_CHUNK_BYTES", 16 * 128 * 4)
+    from sdt6d_warp.sparse.conv_config import configured
+    with configured(cpu_chunk_min_rows=16, cpu_chunk_bytes=16 * 128 * 4):
+        _check_offset_loop_chunks(device, strided)
+
+
+def _check_offset_loop_chunks(device, strided):
     shape = [12, 12, 12]
     idx = _sites(21, shape=shape, density=0.2)
     if strided:
@@ -165,6 +169,9 @@ def test_offset_loop_chunks_and_wide_rows(device, strided, monkeypatch):
     assert kmap.pairs().offsets[-1] > 20 * 16  # many chunks
     _check_against_dense(device, "offset_loop", idx, kmap, conv, cin=64, cout=128, dtype=torch.float32)
     _check_against_dense(device, "offset_loop", idx, kmap, conv, cin=128, cout=64, dtype=torch.float32)
+    if device == "cpu":  # the pieces of 16-row chunks are the map's, in its explicit cache
+        rows = {key[1] for key in kmap.cache if key[0] == "offset_loop"}
+        assert rows == {16}
 
 
 @pytest.mark.parametrize("algo", ALGORITHMS)
@@ -306,3 +313,62 @@ def test_cpu_cuda_parity_and_half(cuda_device, algo):
     torch.testing.assert_close(y.float().cpu(), outs["cpu"][0], atol=2e-2, rtol=2e-2)
     torch.testing.assert_close(gx.float().cpu(), outs["cpu"][1], atol=2e-2, rtol=2e-2)
     torch.testing.assert_close(gw.float().cpu(), outs["cpu"][2], atol=1e-1, rtol=2e-2)
+
+
+def test_sequential_runs_every_module_on_empty_input(device):
+    # an empty selection (after thresholding or top-K) must pass through every layer, dense ones
+    # included, and come out with the last layer's channels: (0, C_out) features, (0, 4) indices
+    empty = torch.zeros((0, 4), dtype=torch.int32, device=device)
+    x = SparseTensor(torch.zeros((0, CIN), device=device, requires_grad=True), empty, [8, 8, 8], BATCH)
+    net = SparseSequential(
+        SubMConv3d(CIN, 8, 3, indice_key="s0"), torch.nn.Linear(8, 6), torch.nn.BatchNorm1d(6), torch.nn.ReLU(),
+        SubMConv3d(6, 7, 3, indice_key="s1"),
+        SparseConv3d(7, 16, 3, 2, 1, indice_key="d0"), torch.nn.Linear(16, 12),
+        SparseInverseConv3d(12, COUT, 3, indice_key="d0"), torch.nn.Linear(COUT, 2),
+    ).to(device).train()
+    y = net(x)
+    assert y.features.shape == (0, 2) and y.indices.shape == (0, 4) and y.spatial_shape == [8, 8, 8]
+    # running statistics untouched by an empty batch (their initial values: mean 0, var 1)
+    assert torch.equal(net[2].running_mean.cpu(), torch.zeros(6))
+    assert torch.equal(net[2].running_var.cpu(), torch.ones(6))
+    y.features.sum().backward()
+    assert all(p.grad is not None and bool((p.grad == 0).all()) for p in net.parameters())
+
+
+@pytest.mark.parametrize("bad_row,got", [([0, 7, 0, 0], "x 0..7"), ([0, 0, 6, 0], "y 0..6"), ([0, 0, 0, 5], "z 0..5"),
+                                         ([0, 0, -1, 0], "y -1..5"), ([2, 0, 0, 0], "batch 0..2"),
+                                         ([-1, 0, 0, 0], "batch -1..1")])
+def test_sparse_tensor_rejects_sites_off_the_grid(device, bad_row, got):
+    # SHAPE = [7, 6, 5], BATCH = 2: the bad row lies one step past the grid on one axis
+    idx = torch.tensor([[0, 0, 0, 0], [1, 6, 5, 4], bad_row], dtype=torch.int32, device=device)
+    feats = torch.zeros(3, CIN, device=device)
+    with pytest.raises(ValueError, match=rf"indices: sites must lie in batch 0\.\.1 .*got .*{got}"):
+        SparseTensor(feats, idx, SHAPE, BATCH)
+    # the hot-loop escape: no check at construction, the kernel map still refuses the site
+    x = SparseTensor(feats, idx, SHAPE, BATCH, check_indices=False)
+    with pytest.raises(ValueError, match="outside"):
+        SubMConv3d(CIN, 4, 3).to(device)(x)
+    # the corners of the grid itself are accepted
+    ok = SparseTensor(feats[:2], idx[:2], SHAPE, BATCH)
+    assert len(ok) == 2
+
+
+
+def test_conv_config_is_explicit_and_validated():
+    from sdt6d_warp.sparse import conv_config
+    from sdt6d_warp.sparse.functional import default_algo, set_default_algo
+
+    cpu = torch.device("cpu")
+    assert default_algo(cpu) == "offset_loop"
+    with conv_config.configured(default_algo={"cpu": "im2col"}, tile_m=32) as cfg:
+        assert default_algo(cpu) == "im2col" and cfg.tile_m == 32 and cfg.default_algo["cuda"] == "gather_mm"
+    assert default_algo(cpu) == "offset_loop" and conv_config.current().tile_m == 64  # restored
+    for bad in ({"cpu_chunk_bytes": 0}, {"tile_k_max": 24}, {"default_algo": {"cpu": "fast"}}, {"chunk": 1}):
+        with pytest.raises(ValueError):
+            conv_config.configure(**bad)
+    assert conv_config.current() == conv_config.ConvConfig()  # a refused change changes nothing
+    set_default_algo("gather_mm", "cpu")
+    try:
+        assert default_algo(cpu) == "gather_mm"
+    finally:
+        set_default_algo("offset_loop", "cpu")

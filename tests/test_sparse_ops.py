@@ -229,6 +229,9 @@ def test_voxelize_rejects_bad_input(device):
         voxelize(torch.tensor([[-0.5, 0.0, 0.0]], device=device), None, 0.1, origin=[0.0, 0.0, 0.0])
     with pytest.raises(ValueError, match="batch: 1 ids"):
         voxelize(good, None, 0.1, batch=torch.tensor([0, 1, 2, 0], device=device), batch_size=2)
+    # 2**32 + 1 would wrap to the valid id 1 in an int32 cast
+    with pytest.raises(ValueError, match=r"batch: values must lie in .*got 0\.\.4294967297"):
+        voxelize(good, None, 0.1, batch=torch.tensor([0, 2**32 + 1, 1, 0], device=device), batch_size=2)
     with pytest.raises(ValueError, match="voxels of"):
         voxelize(torch.tensor([[0.0, 0, 0], [200.0, 0, 0]], device=device), None, 0.001)
     with pytest.raises(ValueError, match="origin must have shape"):
@@ -297,7 +300,8 @@ def test_coarsen_is_deterministic_and_rejects_bad_factor(device):
     with pytest.raises(ValueError, match="reduce"):
         coarsen(x, 2, reduce="sum")
     outside = SparseTensor(x.features[:2], torch.tensor([[0, 1, 1, 1], [0, 40, 0, 0]], dtype=torch.int32,
-                                                        device=device), [40, 40, 40], 2)
+                                                        device=device), [40, 40, 40], 2,
+                           check_indices=False)  # coarsen's own guard, for tensors built unchecked
     with pytest.raises(ValueError, match="1 sites lie outside spatial_shape"):
         coarsen(outside, 2)
 

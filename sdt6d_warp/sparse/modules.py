@@ -3,14 +3,16 @@
 SubMConv3d, SparseConv3d and SparseInverseConv3d take spconv's arguments (in_channels,
 out_channels, kernel_size, stride, padding, dilation, groups, bias, indice_key) and hold spconv's
 parameters: `weight` in the KRSC layout [Cout, kD, kH, kW, Cin] and `bias` (Cout,), initialised
-as spconv does, so a spconv state_dict loads with load_state_dict(strict=True). spconv's
+as spconv does, so a spconv state_dict loads with load_state_dict(strict=True). To compute what
+the spconv model computed, load it with spconv_weights.load_spconv_state_dict(): spconv reads
+the weight of a one-voxel kernel as a (Cin, Cout) matrix, which that function converts. spconv's
 `algo` (ConvAlgo) is replaced by this engine's algorithm name (see functional.ALGORITHMS).
 
 Kernel maps travel on SparseTensor.indice_dict under `indice_key`, as in spconv: a layer's output
 carries a copy of its input's dict plus the map it built; submanifold layers with the same key
 reuse one map; an inverse conv reads the map of the strided conv with its key and restores
 that conv's input sites (rows, order and grid). SparseSequential applies modules that are not
-sparse (BatchNorm1d, ReLU, ...) to .features.
+sparse (BatchNorm1d, ReLU, ...) to .features, empty tensors included.
 """
 from __future__ import annotations
 
@@ -104,7 +106,9 @@ class _SparseConvNd(SparseModule):
         else:
             indices, shape = kmap.out_indices, kmap.out_spatial_shape
             voxel_size, origin = _coarse_frame(x.voxel_size, x.origin, kmap)
-        return SparseTensor(features, indices, shape, x.batch_size, indice_dict, voxel_size, origin)
+        # the sites come from the checked input or from the map built over it
+        return SparseTensor(features, indices, shape, x.batch_size, indice_dict, voxel_size, origin,
+                            check_indices=False)
 
 
 def _coarse_frame(voxel_size, origin, kmap: KernelMap):
@@ -224,9 +228,12 @@ class SparseSequential(SparseModule):
         return len(self._modules)
 
     def forward(self, x):
+        # Every module runs, also on an empty tensor (thresholding and top-K can select nothing):
+        # torch's layers take (0, C) features, so the channel count stays right through the chain
+        # (BatchNorm leaves its running statistics alone on an empty batch).
         for module in self._modules.values():
             if isinstance(module, SparseModule) or not isinstance(x, SparseTensor):
                 x = module(x)
-            elif len(x):
+            else:
                 x = x.replace_feature(module(x.features))
         return x

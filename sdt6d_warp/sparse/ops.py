@@ -41,12 +41,12 @@ import torch
 import warp as wp
 
 from .. import _arrays
-from ..hashmap import MAX_BATCH, VoxelHashTable
+from ..hashmap import COORD_MAX, MAX_BATCH, VoxelHashTable
 from ..kernels import sparse_ops as K
 from ..kernels import voxelize as VK
 from .tensor import SparseTensor
 
-SITE_MAX = (1 << 17) - 1
+SITE_MAX = COORD_MAX  # largest site per axis: the hash key range, which kernels/voxelize.py enforces
 VOXEL_REDUCTIONS = ("mean", "max", "first")
 POOL_REDUCTIONS = ("mean", "max")
 
@@ -281,6 +281,7 @@ def voxelize(
             raise ValueError(f"batch on {batch.device} but points on {tdev}")
         if batch_size is None:
             batch_size = int(batch.max().item()) + 1 if n else 1
+        _arrays.check_integer_cast(batch, np.int32, "batch")  # no wrap-around into a valid id
         batch_ids = batch.to(torch.int32)
     batch_size = int(batch_size)
     if not 1 <= batch_size <= MAX_BATCH + 1:
@@ -325,8 +326,9 @@ def voxelize(
     if not parts:
         parts.append(torch.ones((groups.count, 1), dtype=points.dtype, device=tdev))
     voxel_features = parts[0] if len(parts) == 1 else torch.cat(parts, dim=1)
+    # sites computed on the grid sized to hold them: no index check needed
     tensor = SparseTensor(voxel_features, groups.coords, spatial_shape, batch_size,
-                          voxel_size=voxel_size, origin=origin_t)
+                          voxel_size=voxel_size, origin=origin_t, check_indices=False)
     return tensor, groups.group_of_row.long(), origin_t
 
 
@@ -403,7 +405,8 @@ def coarsen(x: SparseTensor, factor: int, reduce: str = "mean") -> tuple[SparseT
     features = _reduce_groups(x.features, groups, reduce, device)
     shape = [(s + factor - 1) // factor for s in x.spatial_shape]
     voxel_size = None if x.voxel_size is None else x.voxel_size * factor
-    coarse = SparseTensor(features, groups.coords, shape, x.batch_size, voxel_size=voxel_size, origin=x.origin)
+    coarse = SparseTensor(features, groups.coords, shape, x.batch_size, voxel_size=voxel_size, origin=x.origin,
+                          check_indices=False)  # the grouping checked the fine sites
     return coarse, groups.group_of_row.long()
 
 
@@ -502,7 +505,7 @@ def lift_features(fine: SparseTensor, coarse: SparseTensor, coarse_subset, facto
     selected, parent = lift(fine, coarse, coarse_subset, factor)
     features = torch.cat([fine.features[selected], coarse.features[parent].to(fine.features.dtype)], dim=1)
     lifted = SparseTensor(features, fine.indices[selected], fine.spatial_shape, fine.batch_size,
-                          voxel_size=fine.voxel_size, origin=fine.origin)
+                          voxel_size=fine.voxel_size, origin=fine.origin, check_indices=False)  # a subset of fine's
     return lifted, selected, parent
 
 
