@@ -26,7 +26,7 @@ def implicit_gemm_kernel(tile_m: int, tile_n: int, tile_k: int, acc_dtype=wp.flo
     key = (tile_m, tile_n, tile_k, acc_dtype)
     if key not in _KERNELS:
 
-        @wp.kernel(enable_backward=False, module="unique")
+        @wp.kernel(enable_backward=False, module="unique", module_options={"enable_backward": False})
         def implicit_gemm(
             x: wp.array2d(dtype=Any),
             w: wp.array3d(dtype=Any),
@@ -58,7 +58,7 @@ def wgrad_kernel(tile_m: int, tile_n: int, tile_k: int, acc_dtype=wp.float32):
     key = ("wgrad", tile_m, tile_n, tile_k, acc_dtype)
     if key not in _KERNELS:
 
-        @wp.kernel(enable_backward=False, module="unique")
+        @wp.kernel(enable_backward=False, module="unique", module_options={"enable_backward": False})
         def wgrad(
             x: wp.array2d(dtype=Any),
             g: wp.array2d(dtype=Any),

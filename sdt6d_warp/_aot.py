@@ -99,29 +99,31 @@ BLOCK_DIMS = {f"{PACKAGE}.icp": _icp_block_dim}
 
 
 def _sparse_tiles_instances() -> list[dict]:
-    """The warp_tiles kernels sdt6d_warp.sparse.functional creates: implicit_gemm (forward and
+    """The warp_tiles kernels sdt6d_warp.sparse.conv_tiles creates (at the default ConvConfig): implicit_gemm (forward and
     dgrad) and wgrad, for every tile shape its size rules give and every feature dtype it
     accepts (x, w and g share the features' dtype; the accumulator is _accum_dtype of it)."""
     import torch
     import warp as wp
 
-    from .sparse import functional as F
+    from .sparse import conv_tiles as F
+    from .sparse.conv_config import ConvConfig
 
+    cfg = ConvConfig()
     channels = range(1, 4097)
     tile_ns = sorted({F._tile_size(c) for c in channels})
-    tile_ks = sorted({min(F.TILE_K_MAX, F._tile_size(c)) for c in channels})
+    tile_ks = sorted({min(cfg.tile_k_max, F._tile_size(c)) for c in channels})
     out = []
     for dtype in (torch.float16, torch.bfloat16, torch.float32, torch.float64):  # sparse_conv's dtypes
         dt = wp.dtype_from_torch(dtype).__name__
-        acc = wp.dtype_from_torch(F._accum_dtype(dtype)).__name__
+        acc = wp.dtype_from_torch(F.accum_dtype(dtype)).__name__
         for factory, second in (("implicit_gemm_kernel", ("w", 3)), ("wgrad_kernel", ("g", 2))):
             for tile_n in tile_ns:
                 for tile_k in tile_ks:
-                    out.append(dict(factory=factory, factory_args=(F.TILE_M, tile_n, tile_k, acc),
+                    out.append(dict(factory=factory, factory_args=(cfg.tile_m, tile_n, tile_k, acc),
                                     overload=(("x", 2, dt), (second[0], second[1], dt)),
-                                    block_dim=F.TILE_BLOCK_DIM,
-                                    label=f"{factory.removesuffix('_kernel')}_{F.TILE_M}x{tile_n}x{tile_k}_{dt}",
-                                    size=F.TILE_M * tile_n * tile_k))
+                                    block_dim=cfg.tile_block_dim,
+                                    label=f"{factory.removesuffix('_kernel')}_{cfg.tile_m}x{tile_n}x{tile_k}_{dt}",
+                                    size=cfg.tile_m * tile_n * tile_k))
     return out
 
 

@@ -55,16 +55,8 @@ pytestmark = pytest.mark.slow
 
 PLAN = _aot.plan(full=os.environ.get("SDT6D_AOT_FULL") == "1")
 
-# units known not to compile, by a fragment of their name: strict, so a fix shows up as a failure
-# that asks for the entry to be removed
-KNOWN_FAILURES = {
-    "bfloat16": (
-        "kernels/sparse_tiles.py: tile_matmul rejects bfloat16 operands when the kernel's *module* "
-        "enables backward; @wp.kernel(enable_backward=False, module='unique') sets only the kernel "
-        "option, so warp_tiles with bfloat16 features fails to build on CUDA (and the CPU). Fix: "
-        "@wp.kernel(enable_backward=False, module='unique', module_options={'enable_backward': False})"
-    ),
-}
+# units expected to fail to build, {name fragment: reason} (strict: a fixed one must leave this list)
+KNOWN_FAILURES: dict = {}
 
 
 def _params():

@@ -93,4 +93,4 @@ def subset(x: SparseTensor, rows: torch.Tensor, features: torch.Tensor | None = 
     at those rows or the given ones."""
     feats = x.features[rows] if features is None else features
     return SparseTensor(feats, x.indices[rows], x.spatial_shape, x.batch_size, voxel_size=x.voxel_size,
-                        origin=x.origin)
+                        origin=x.origin, check_indices=False)  # rows of a valid tensor

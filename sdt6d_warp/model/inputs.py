@@ -6,8 +6,8 @@ into the fused representation the config asks for:
           theta_tsdf = theta, truncation 8 theta), optionally limited to |phi| <= tsdf_max_abs_phi;
   "pc"    the union of the back-projected points of all views.
 It also keeps the scene points that ICP refines against (the point cloud averaged per voxel of
-theta). One SparseTSDF is reused across scenes (reset, or rebuilt larger when a scene needs more
-blocks).
+theta). One SparseTSDF is reused across scenes (reset between them; its block table grows as a
+scene needs).
 
 `batch_scenes` voxelises several fused scenes into one SparseTensor (batch index per scene, each
 scene with its own origin) with 4 feature channels: TSDF: mean phi and the centroid offset of the
@@ -20,7 +20,6 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..hashmap import HashTableFullError
 from ..sparse.ops import voxelize
 from ..sparse.tensor import SparseTensor
 
@@ -39,7 +38,7 @@ class SceneFuser:
     """Fuses multi-view samples on one device (see the module docstring)."""
 
     def __init__(self, representation: str, voxel_size: float, device="cpu", tsdf_max_abs_phi: float = 1.0,
-                 max_blocks: int = 1 << 13, depth_max: float = 3.0):
+                 depth_max: float = 3.0):
         if representation not in ("tsdf", "pc"):
             raise ValueError(f"representation must be 'tsdf' or 'pc', got {representation!r}")
         self.representation = representation
@@ -47,14 +46,13 @@ class SceneFuser:
         self.device = torch.device(device)
         self.tsdf_max_abs_phi = float(tsdf_max_abs_phi)
         self.depth_max = float(depth_max)
-        self._max_blocks = int(max_blocks)
         self._volume = None
 
     def _tsdf(self):
         from ..tsdf import SparseTSDF
 
         if self._volume is None:
-            self._volume = SparseTSDF(self.voxel_size, max_blocks=self._max_blocks, device=str(self.device))
+            self._volume = SparseTSDF(self.voxel_size, device=str(self.device))
         else:
             self._volume.reset()
         return self._volume
@@ -74,15 +72,8 @@ class SceneFuser:
         if self.representation == "pc":
             points = fuse_point_cloud(views, Ks, T_w2c, depth_scale=1.0, depth_max=self.depth_max)
             return FusedScene(points.float(), None, icp_points.float())
-        while True:
-            volume = self._tsdf()
-            try:
-                volume.integrate_views(views, Ks, T_w2c, depth_scale=1.0, depth_max=self.depth_max)
-                break
-            except HashTableFullError:
-                # a scene larger than any before: a volume four times larger, then the scene again
-                self._max_blocks *= 4
-                self._volume = None
+        volume = self._tsdf()
+        volume.integrate_views(views, Ks, T_w2c, depth_scale=1.0, depth_max=self.depth_max)
         p_sdf = volume.to_points_sdf()
         if self.tsdf_max_abs_phi < 1.0:
             p_sdf = p_sdf[p_sdf[:, 3].abs() <= self.tsdf_max_abs_phi]
