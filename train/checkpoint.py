@@ -101,3 +101,20 @@ def check_config(checkpoint: dict, config: ExperimentConfig, path: str | Path, a
         raise CheckpointMismatch(f"checkpoint {path} was written with another config; differing fields: "
                                  + "; ".join(diff))
     return saved
+
+
+def export_model(checkpoint: dict, path: str | Path, half: bool = True, extra: dict | None = None) -> None:
+    """A small weights-only file for inference: the model's state (float16 by default; buffers
+    such as BatchNorm statistics stay float32), the config and optional `extra` figures."""
+    state = {}
+    for k, v in checkpoint["model"].items():
+        is_param_like = v.is_floating_point() and not k.endswith(("running_mean", "running_var"))
+        state[k] = v.half() if half and is_param_like else v
+    payload = {"model": state, "config": checkpoint["config"], "global_step": checkpoint.get("global_step", 0),
+               "extra": extra or {}}
+    save_checkpoint(path, payload)
+
+
+def model_state_float32(state: dict) -> dict:
+    """An exported (possibly float16) model state as float32 tensors for load_state_dict."""
+    return {k: (v.float() if v.is_floating_point() else v) for k, v in state.items()}

@@ -209,6 +209,14 @@ class Trainer:
         if self.device.type == "cuda":
             self.writer.add_scalar("memory/peak_gb", torch.cuda.max_memory_allocated(self.device) / 2**30, r.step)
 
+    def _log_line(self, r: StepResult) -> str:
+        terms = " ".join(f"{k} {v:.4g}" for k, v in r.terms.items())
+        mem = ""
+        if self.device.type == "cuda":
+            mem = f" peak {torch.cuda.max_memory_allocated(self.device) / 2**30:.2f} GiB"
+        return (f"step {r.step} epoch {r.epoch} loss {r.loss:.4g} ({terms}) lr {self.scheduler.get_last_lr()[0]:.3g} "
+                f"{self.config.train.batch_size / max(r.seconds, 1e-9):.2f} scenes/s{mem}")
+
     def fit(self, max_steps: int | None = None, time_limit: float | None = None) -> list[StepResult]:
         """Train until the configured epochs end, or `max_steps` more steps, or `time_limit`
         seconds have passed (a checkpoint is written when it stops early)."""
@@ -235,6 +243,8 @@ class Trainer:
                 results.append(r)
                 self._log_step(r)
                 bar.update(1)
+                if bar.disable and self.is_main and r.step % tc.log_every == 0:
+                    print(self._log_line(r), flush=True)
                 bar.set_postfix({**{k: f"{v:.3g}" for k, v in r.terms.items()},
                                  "scenes/s": f"{tc.batch_size / max(r.seconds, 1e-9):.2f}"}, refresh=False)
                 if tc.checkpoint_every and self.global_step % tc.checkpoint_every == 0:
@@ -259,7 +269,11 @@ class Trainer:
         if self.val_set is not None and tc.validate_every and (finished + 1) % tc.validate_every == 0 \
                 and self.stage(finished) == "all":
             metrics = self.validate()
-            record.update(metrics)
+            record.update({k: v for k, v in metrics.items() if k != "per_threshold"})
+            if self.is_main:
+                print(f"validation after epoch {finished} (step {self.global_step}): " + ", ".join(
+                    f"{k} {metrics[k]:.3f}" for k in ("AP", "AP25", "AP25mm", "roi_recall", "seconds_per_scene")
+                    if k in metrics), flush=True)
             if self.writer is not None:
                 for k in ("AP", "AP25", "AP25mm", "roi_recall"):
                     if k in metrics and metrics[k] == metrics[k]:

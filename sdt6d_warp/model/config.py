@@ -170,7 +170,7 @@ class ModelConfig:
     roi_channels: tuple[int, ...] = (32, 64, 96)
     roi_blocks: int = 1
     roi_beta: float = 10.0
-    roi_eps: float = 0.1
+    roi_eps: float = 0.02
     roi_kappa: float = 0.5
     obj_channels: int = 64
     obj_blocks: int = 2
@@ -237,7 +237,10 @@ class TargetConfig:
     object_distance: a fine voxel belongs to the instance whose posed model surface is nearest if
     it lies within this many metres (None: max(1.5 theta, 3 mm)).
     roi_sigma_center / roi_sigma_boundary: sigma_c, sigma_b of Eq. 3 in `roi_sigma_unit`
-    ("mm", "fine" voxels or "coarse" voxels; the paper gives no unit).
+    ("mm", "fine" voxels or "coarse" voxels; the paper gives no unit). Measured with an exact RoI
+    head (eps 0.02, see ModelConfig): fine voxels (12 / 8 mm at 2 mm) keep 99.8 % of the object
+    voxels and drop 77 % of the background; mm (6 / 4 mm) keep only 78 %; coarse voxels (120 /
+    80 mm) keep everything and drop nothing. Hence "fine".
     roi_focal_alpha / roi_focal_gamma: alpha and gamma of Eq. 4 (CornerNet's beta 4 and alpha 2).
     obj_focal_alpha / obj_focal_gamma: the objectness focal loss (RetinaNet 0.25, 2).
     class_weighting: "inverse_log" (ENet: w_c = 1 / ln(1.02 + f_c), f_c the class frequency over
