@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from sdt6d_warp._io import _umask
 from sdt6d_warp.model.config import differences
 
 from .config import ExperimentConfig, config_from_mapping
@@ -64,6 +65,7 @@ def save_checkpoint(path: str | Path, payload: dict) -> None:
             torch.save(payload, f)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())  # a plain open()'s permissions, not mkstemp's 0600
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

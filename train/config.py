@@ -122,8 +122,11 @@ class TrainConfig:
     validate_every: int = 1
     log_every: int = 10
     best_metric: str = "AP"
+    cpu_threads: int = 1  # torch threads on the CPU: the sparse layers' small matmuls gain little from
+    # more, and spinning threads slowed a CPU step from 0.5 s to 5-19 s on two shared cores (measured)
 
     def __post_init__(self):
+        _check(self.cpu_threads >= 1, f"cpu_threads must be >= 1, got {self.cpu_threads}")
         _check(self.epochs >= 1, f"epochs must be >= 1, got {self.epochs}")
         _check(0 <= self.roi_warmup_epochs < self.epochs or self.epochs == self.roi_warmup_epochs == 1,
                f"roi_warmup_epochs must be below epochs ({self.epochs}), got {self.roi_warmup_epochs}")

@@ -91,6 +91,8 @@ class Trainer:
         self.progress = progress
         self.is_main = True
         tc = config.train
+        if self.device.type == "cpu":
+            torch.set_num_threads(tc.cpu_threads)
         torch.manual_seed(tc.seed)
         np.random.seed(tc.seed % 2**32)
         if tc.deterministic:
@@ -260,6 +262,13 @@ class Trainer:
         self.save()
         return results
 
+    def _plot(self) -> None:
+        from .plot import plot_history
+
+        if self.is_main:
+            plot_history(self.history, self.out_dir / "validation.png",
+                         title=f"validation on {len(self.val_set) if self.val_set is not None else 0} held-out scenes")
+
     def _end_epoch(self) -> None:
         tc = self.config.train
         finished = self.epoch
@@ -284,9 +293,11 @@ class Trainer:
                 self.history.append(record)
                 self.save("best.pt")
                 self.save()
+                self._plot()
                 return
         self.history.append(record)
         self.save()
+        self._plot()
 
     def validate(self) -> dict:
         from .predict import Predictor

@@ -60,7 +60,7 @@ class Predictor:
 
         from sdt6d_warp.metrics import bop_eval
 
-        samples, dets, times, recalls = [], [], [], []
+        samples, dets, times, recalls, drops = [], [], [], [], []
         for i in tqdm(range(len(dataset)), desc="validate", unit="scene", disable=not progress, leave=False):
             scene = dataset[i]
             per_scene, seconds, (batch, out) = self.detect([scene])
@@ -68,6 +68,7 @@ class Predictor:
             fg = instance >= 0
             kept = out.roi.keep[out.roi.fine_to_coarse]
             recalls.append(float((kept & fg).sum()) / max(int(fg.sum()), 1))
+            drops.append(float((~kept & ~fg).sum()) / max(int((~fg).sum()), 1))
             samples.append(scene.sample)
             dets.append(per_scene[0])
             times.append(seconds)
@@ -79,6 +80,7 @@ class Predictor:
             models = bop_eval.eval_models(model_source, self.objects.obj_ids)
         scores = evaluate_bop24(estimates, gt, models, exclude_obj_ids=self.config.data.exclude_obj_ids)
         scores["roi_recall"] = float(np.mean(recalls)) if recalls else float("nan")
+        scores["roi_drop"] = float(np.mean(drops)) if drops else float("nan")
         scores["seconds_per_scene"] = float(np.mean(times)) if times else float("nan")
         return scores
 

@@ -35,7 +35,7 @@ data:
   val_scenes: 20
   tilt_deg: 5.0
 train:
-  epochs: 6
+  epochs: 16
   roi_warmup_epochs: 1
   force_gt_epochs: 2
   steps_per_epoch: 150
