@@ -23,7 +23,7 @@ import yaml
 from sdt6d_warp.model.config import (ConfigError, DecodeConfig, ModelConfig, TargetConfig, from_dict, to_dict)
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
-SOURCES = ("synthetic", "bop")
+SOURCES = ("synthetic", "bop", "mvycb")
 PRECISIONS = ("fp32", "bf16", "fp16")
 
 
@@ -40,7 +40,10 @@ class DataConfig:
     `train_seed` (scene indices 0..train_scenes-1) and `val_seed` (never the same seed); parts
     (PartLibrary names, None = all), num_objects (min, max) per bin, cameras, image_size (W, H).
     source "bop": BopDataset(root, train_split / val_split, sensors); obj_ids the objects the model
-    knows (None = every object in models_info.json).
+    knows (None = every object in models_info.json); val_scenes: the first that many groups of
+    the validation split (0: no validation).
+    source "mvycb": MV-YCB SymMovCam under root (splits "train" / "val" of image_sets/), the
+    views `frames` of each sequence, model points from models_dir (YCB-Video layout).
 
     Augmentation (training only; the same transform moves the input and the GT): a rotation of
     the world about the gravity axis (z) by a uniform angle, a tilt up to tilt_deg about a random
@@ -65,6 +68,8 @@ class DataConfig:
     sensors: list[str] | None = None
     obj_ids: list[int] | None = None
     exclude_obj_ids: list[int] = field(default_factory=list)
+    models_dir: str | None = None
+    frames: list[int] = field(default_factory=lambda: [50, 51, 52])
     rotate_z: bool = True
     tilt_deg: float = 5.0
     view_dropout: float = 0.0  # probability of dropping each non-reference view
@@ -83,7 +88,8 @@ class DataConfig:
         _check(self.train_scenes >= 1 and self.val_scenes >= 0, "train_scenes must be >= 1 and val_scenes >= 0")
         _check(self.source != "synthetic" or self.train_seed != self.val_seed,
                f"val_seed must differ from train_seed ({self.train_seed}) so validation scenes are never trained on")
-        _check(self.source != "bop" or self.root is not None, "source 'bop' needs root (the dataset folder)")
+        _check(self.source == "synthetic" or self.root is not None, f"source {self.source!r} needs root (the dataset folder)")
+        _check(self.source != "mvycb" or self.models_dir is not None, "source 'mvycb' needs models_dir (YCB-Video models)")
         _check(0 <= self.tilt_deg <= 45, f"tilt_deg must be in [0, 45], got {self.tilt_deg}")
         _check(0 <= self.view_dropout < 1, f"view_dropout must be in [0, 1), got {self.view_dropout}")
         _check(self.min_views >= 1, f"min_views must be >= 1, got {self.min_views}")

@@ -46,6 +46,11 @@ def build_objects(config: ExperimentConfig) -> tuple[ObjectSet, object]:
     if d.source == "synthetic":
         library = part_library(d)
         return ObjectSet.from_part_library(library, t.model_points, t.rot_points), library
+    if d.source == "mvycb":
+        from .mvycb import load_models, objects_from_models
+
+        models = load_models(d.root, d.models_dir)
+        return objects_from_models(models, d.obj_ids, t.model_points, t.rot_points), models
     from sdt6d_warp.data.bop import BopDataset
 
     dataset = BopDataset(d.root, split=d.train_split, sensors=d.sensors)
@@ -59,9 +64,17 @@ def build_datasets(config: ExperimentConfig, objects: ObjectSet, device: str, li
         train = SyntheticScenes(d, d.train_seed, d.train_scenes, gen_device, library)
         val = SyntheticScenes(d, d.val_seed, d.val_scenes, gen_device, train.library) if d.val_scenes else None
         return train, val
-    train = BopScenes(d, d.train_split, objects)
-    val = BopScenes(d, d.val_split, objects) if d.val_scenes else None
-    return train, val
+    from torch.utils.data import Subset
+
+    if d.source == "mvycb":
+        from .mvycb import MvYcbScenes
+
+        train, val = MvYcbScenes(d, d.train_split, objects), MvYcbScenes(d, d.val_split, objects)
+    else:
+        train, val = BopScenes(d, d.train_split, objects), BopScenes(d, d.val_split, objects)
+    if not d.val_scenes:
+        return train, None
+    return train, Subset(val, range(min(d.val_scenes, len(val))))
 
 
 def lr_lambda(step: int, warmup: int, total: int, min_ratio: float) -> float:

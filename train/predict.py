@@ -72,6 +72,15 @@ class Predictor:
             samples.append(scene.sample)
             dets.append(per_scene[0])
             times.append(seconds)
+        if self.config.data.source == "mvycb":  # the ADD(-S) family (paper Table 3), not BOP AP
+            from .mvycb import add_family_of_detections
+
+            scores = add_family_of_detections(samples, dets, model_source)
+            scores = {**{k: v for k, v in scores["ALL"].items()}, "per_class": scores["per_class"],
+                      "roi_recall": float(np.mean(recalls)), "roi_drop": float(np.mean(drops)),
+                      "seconds_per_scene": float(np.mean(times))}
+            scores["AP"] = scores["ADD-S_AUC"] / 100.0  # the figure best_metric and the curve follow
+            return scores
         estimates = detections_to_estimates(samples, dets, times)
         gt = dict(image_gt_of_sample(s) for s in samples)
         if hasattr(model_source, "parts"):

@@ -7,8 +7,8 @@
   centres (C, 3)                  the model's bounding-box centre in the model frame (BOP's
                                   models_info min + size / 2): the point translation votes aim at
   diameters (C,)                  model diameters (BOP models_info), metres
-Built from the procedural part library or from a BOP dataset's models/ (models_eval/ is only for
-scoring). Sampling is seeded, so the same models give the same points.
+Built from the procedural part library, a BOP dataset's models/ (models_eval/ is only for
+scoring) or point clouds (YCB-Video's points.xyz). Sampling is seeded, so the same models give the same points.
 """
 from __future__ import annotations
 
@@ -70,6 +70,30 @@ class ObjectSet:
                    torch.as_tensor(np.stack(sparse), dtype=torch.float32),
                    torch.as_tensor(np.asarray(centres, np.float64), dtype=torch.float32),
                    torch.as_tensor(np.asarray(diameters, np.float64), dtype=torch.float32))
+
+    @classmethod
+    def from_point_clouds(cls, obj_ids: Sequence[int], clouds: Sequence[np.ndarray], surface_count: int = 2048,
+                          rot_count: int = 256, seed: int = 0) -> "ObjectSet":
+        """Models given as point clouds (metres; e.g. YCB-Video's points.xyz): subsampled (with
+        repetition where a cloud is smaller), bounding-box centres, diameters as the largest
+        distance between two points of the cloud's convex hull."""
+        from scipy.spatial import ConvexHull
+
+        rng = np.random.default_rng(seed)
+        dense, batch, sparse, centres, diameters = [], [], [], [], []
+        for c, pts in enumerate(clouds):
+            pts = np.asarray(pts, np.float64).reshape(-1, 3)
+            pick = lambda n: pts[rng.permutation(len(pts))[:n]] if len(pts) >= n else pts[rng.integers(0, len(pts), n)]  # noqa: E731
+            dense.append(pick(surface_count))
+            batch.append(np.full(len(dense[-1]), c, np.int32))
+            sparse.append(pick(rot_count))
+            centres.append(0.5 * (pts.min(0) + pts.max(0)))
+            hull = pts[ConvexHull(pts).vertices]
+            diameters.append(float(np.sqrt(((hull[:, None] - hull[None]) ** 2).sum(-1)).max()))
+        return cls([int(o) for o in obj_ids], torch.as_tensor(np.concatenate(dense), dtype=torch.float32),
+                   torch.as_tensor(np.concatenate(batch)), torch.as_tensor(np.stack(sparse), dtype=torch.float32),
+                   torch.as_tensor(np.asarray(centres), dtype=torch.float32),
+                   torch.as_tensor(np.asarray(diameters), dtype=torch.float32))
 
     @classmethod
     def from_part_library(cls, library, surface_count: int = 2048, rot_count: int = 256) -> "ObjectSet":

@@ -1,0 +1,96 @@
+"""MV-YCB SymMovCam as a training source, and its ADD(-S) evaluation (paper Table 3).
+
+Scenes come from sdt6d_warp.data.mvycb.MvYcbDataset (one sequence = one multi-view sample of the
+configured frames, e.g. three views for mvycb-2mm.yaml). The object models are YCB-Video's point
+clouds, ROOT_MODELS/<NNN_name>/points.xyz (x y z in metres per line), named by the lines of the
+dataset's dataset_config/classes_with_numbers.txt; obj_id = 1-based line number, as the reader
+numbers classes. Symmetric classes follow the YCB habit (13, 16, 19, 20, 21).
+
+Evaluation follows PoseCNN / SyMFM6D: each GT instance takes the highest-scored estimate of its
+class in that scene (each class appears once per MV-YCB scene), a missed instance is a failure,
+and the ADD-S AUC, ADD(-S) AUC and < 2 cm accuracies come from metrics.adds.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from torch.utils.data import Dataset
+
+from sdt6d_warp.data.mvycb import MvYcbDataset, MvYcbFormatError
+from sdt6d_warp.metrics.adds import evaluate_add_family
+from sdt6d_warp.model.objects import ObjectSet
+
+from .config import DataConfig
+
+
+def class_folders(root: str | Path) -> dict:
+    """{obj_id: folder name ('002_master_chef_can')} from classes_with_numbers.txt."""
+    path = Path(root) / "dataset_config" / "classes_with_numbers.txt"
+    if not path.is_file():
+        raise MvYcbFormatError(f"{path}: file not found")
+    lines = [line.strip() for line in path.read_text().splitlines()]
+    return {n + 1: line for n, line in enumerate(lines) if line}
+
+
+def load_models(root: str | Path, models_dir: str | Path) -> dict:
+    """{obj_id: (P, 3) float64 model points in metres} from YCB-Video's points.xyz files."""
+    out = {}
+    for obj_id, name in class_folders(root).items():
+        path = Path(models_dir) / name / "points.xyz"
+        if not path.is_file():
+            raise MvYcbFormatError(f"{path}: model points not found (YCB-Video layout: MODELS/{name}/points.xyz)")
+        pts = np.loadtxt(path, dtype=np.float64, ndmin=2)
+        if pts.shape[1] < 3 or not len(pts):
+            raise MvYcbFormatError(f"{path}: expected lines of x y z")
+        out[obj_id] = pts[:, :3]
+    return out
+
+
+def objects_from_models(models: dict, obj_ids=None, surface_count: int = 2048, rot_count: int = 256) -> ObjectSet:
+    ids = sorted(models) if obj_ids is None else [int(o) for o in obj_ids]
+    missing = [o for o in ids if o not in models]
+    if missing:
+        raise ValueError(f"obj_ids {missing} have no model points")
+    return ObjectSet.from_point_clouds(ids, [models[o] for o in ids], surface_count, rot_count)
+
+
+class MvYcbScenes(Dataset):
+    """The sequences of one MV-YCB split as TrainScenes."""
+
+    def __init__(self, config: DataConfig, split: str, objects: ObjectSet):
+        self.dataset = MvYcbDataset(config.root, split=split, frames=config.frames)
+        self.objects = objects
+        self.split = split
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int):
+        from .data import TrainScene, _drop_gts
+
+        sample = self.dataset[index]
+        known = np.isin(sample.obj_ids, self.objects.obj_ids)
+        if not known.all():
+            sample = _drop_gts(sample, known)
+        return TrainScene(sample, self.objects.class_of(sample.obj_ids),
+                          f"mvycb-{self.split}-{sample.scene_id}")
+
+
+def add_family_of_detections(samples, detections, models: dict) -> dict:
+    """ADD(-S) scores (metrics.adds) of per-scene detections {obj_ids, scores, poses model->world}
+    against the samples' GT, in each sample's reference camera."""
+    pairs = []
+    for sample, det in zip(samples, detections):
+        T = np.asarray(sample.T_w2c[sample.reference_view], np.float64)
+        gt = T @ sample.poses_m2w
+        est = T @ np.asarray(det["poses"], np.float64).reshape(-1, 4, 4)
+        ids, scores = np.asarray(det["obj_ids"]).reshape(-1), np.asarray(det["scores"]).reshape(-1)
+        for g, obj_id in enumerate(sample.obj_ids):
+            mine = np.flatnonzero(ids == obj_id)
+            if len(mine):
+                k = mine[np.argmax(scores[mine])]
+                pairs.append((int(obj_id), gt[g, :3, :3], gt[g, :3, 3], est[k, :3, :3], est[k, :3, 3]))
+            else:
+                pairs.append((int(obj_id), gt[g, :3, :3], gt[g, :3, 3], None, None))
+    return evaluate_add_family(pairs, models)
