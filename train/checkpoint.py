@@ -21,12 +21,17 @@ from typing import Any
 import numpy as np
 import torch
 
+from sdt6d_warp._io import _umask
 from sdt6d_warp.model.config import differences
 
 from .config import ExperimentConfig, config_from_mapping
 
 
-class CheckpointMismatch(ValueError):
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used: missing, unreadable, or of another config."""
+
+
+class CheckpointMismatch(CheckpointError):
     """A checkpoint written with another config than the one asked for."""
 
 
@@ -45,17 +50,21 @@ def rng_state() -> dict:
 
 
 def set_rng_state(state: dict) -> None:
-    torch.set_rng_state(state["torch"])
+    """The states of rng_state() back (its tensors may have been loaded onto another device: the
+    generators take CPU byte tensors)."""
+    torch.set_rng_state(state["torch"].cpu())
     n = state["numpy"]
-    np.random.set_state(("MT19937", n["keys"].numpy().astype(np.uint32), n["pos"], n["has_gauss"], n["cached_gaussian"]))
+    np.random.set_state(("MT19937", n["keys"].cpu().numpy().astype(np.uint32), n["pos"], n["has_gauss"],
+                         n["cached_gaussian"]))
     py = state["python"]
     random.setstate((py[0], tuple(py[1]), py[2]))
     if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+        torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda"]])
 
 
 def save_checkpoint(path: str | Path, payload: dict) -> None:
-    """torch.save through a temporary file, fsync, rename, fsync of the folder."""
+    """torch.save through a temporary file, fsync, rename, fsync of the folder. The file gets the
+    permissions a plain open() gives (as every file sdt6d_warp._io writes), not the temporary's 0600."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
@@ -64,6 +73,7 @@ def save_checkpoint(path: str | Path, payload: dict) -> None:
             torch.save(payload, f)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o666 & ~_umask())
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -82,8 +92,9 @@ def load_checkpoint(path: str | Path, map_location: Any = "cpu") -> dict:
         raise FileNotFoundError(f"checkpoint {path}: no such file")
     try:
         return torch.load(path, map_location=map_location, weights_only=True)
-    except Exception as exc:  # noqa: BLE001 - a damaged or foreign file: say which
-        raise ValueError(f"checkpoint {path}: cannot be read ({type(exc).__name__}: {exc})") from None
+    except Exception as exc:  # noqa: BLE001 - a damaged or foreign file: say which, in one line
+        reason = " ".join(f"{type(exc).__name__}: {exc}".split())
+        raise CheckpointError(f"checkpoint {path}: cannot be read ({reason})") from None
 
 
 # fields that may differ between a checkpoint and the run that resumes it (they do not change

@@ -4,8 +4,10 @@
               [--max-steps N] [--time-limit SECONDS]
   sdt6d predict --checkpoint CKPT --dataset DIR [--split test] [--out results.csv] [--device]
 
-Errors a user makes (a missing file, an unknown config key, a checkpoint of another config, CUDA
-asked for where there is none) print one line and exit with status 2, without a traceback.
+Errors a user makes (a missing file, an unknown config key, a checkpoint of another config or one
+that cannot be read, CUDA asked for where there is none) print one line and exit with status 2,
+without a traceback. A run stopped by a NaN or infinite loss prints its one line (the term, the
+step, the scenes) and the last good checkpoint, and exits with status 1.
 """
 from __future__ import annotations
 
@@ -43,9 +45,9 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
 def run_train(args) -> int:
     from sdt6d_warp.model.config import ConfigError
 
-    from .checkpoint import CheckpointMismatch
+    from .checkpoint import CheckpointError
     from .config import load_config
-    from .loop import Trainer
+    from .loop import NonFiniteLoss, Trainer
 
     try:
         device = check_device(args.device)
@@ -53,10 +55,16 @@ def run_train(args) -> int:
         if args.resume is not None and not Path(args.resume).is_file():
             raise UsageError(f"--resume {args.resume}: no such checkpoint")
         trainer = Trainer(config, args.out, device, resume=args.resume, progress=not args.no_progress)
-    except (UsageError, ConfigError, CheckpointMismatch, FileNotFoundError) as exc:
+    except (UsageError, ConfigError, CheckpointError, FileNotFoundError) as exc:
         print(f"sdt6d train: {exc}", file=sys.stderr)
         return 2
-    trainer.fit(max_steps=args.max_steps, time_limit=args.time_limit)
+    try:
+        trainer.fit(max_steps=args.max_steps, time_limit=args.time_limit)
+    except NonFiniteLoss as exc:
+        last = trainer.out_dir / "last.pt"
+        kept = f"last good checkpoint {last}" if last.is_file() else "no checkpoint was written"
+        print(f"sdt6d train: stopped: {exc}; {kept}", file=sys.stderr)
+        return 1
     last = trainer.history[-1] if trainer.history else {}
     summary = ", ".join(f"{k} {last[k]:.3f}" for k in ("AP", "AP25", "AP25mm") if k in last)
     print(f"trained to step {trainer.global_step} (epoch {trainer.epoch}); checkpoint {trainer.out_dir / 'last.pt'}"

@@ -100,8 +100,10 @@ class TrainConfig:
     all steps. force_gt_epochs: epochs (after the warm-up) in which top-K also keeps the GT object
     voxels it missed. precision: fp32, or bf16 / fp16 autocast on CUDA (fp16 with a GradScaler).
     deterministic: the sparse engine's fixed-order sums are always on; this also asks torch for
-    deterministic algorithms. checkpoint_every: steps between mid-epoch checkpoints (0: epoch
-    ends only). validate_every: epochs between validations (0: never).
+    deterministic algorithms during fit(), which an exact resume on a multi-threaded CPU needs
+    (torch's backward of an indexed gather otherwise adds in thread order). checkpoint_every:
+    steps between mid-epoch checkpoints (0: epoch ends only). validate_every: epochs between
+    validations (0: never).
     """
 
     epochs: int = 20
@@ -183,15 +185,22 @@ def load_config(path: str | Path, overrides: list[str] | None = None) -> Experim
     try:
         data = yaml.safe_load(p.read_text()) or {}
     except yaml.YAMLError as exc:
-        raise ConfigError(f"{p}: not valid YAML ({exc})") from None
+        raise ConfigError(f"{p}: not valid YAML ({' '.join(str(exc).split())})") from None
     if not isinstance(data, dict):
         raise ConfigError(f"{p}: expected a mapping of sections, got {type(data).__name__}")
     for item in overrides or []:
         if "=" not in item:
             raise ConfigError(f"override {item!r}: expected section.key=value")
         key, value = item.split("=", 1)
-        _set(data, key.strip(), yaml.safe_load(value), f"override {item!r}")
-    return config_from_mapping(data, str(p))
+        try:
+            parsed = yaml.safe_load(value)
+        except yaml.YAMLError as exc:
+            reason = " ".join(str(exc).split())
+            raise ConfigError(f"override {item!r}: the value is not valid YAML ({reason})") from None
+        _set(data, key.strip(), parsed, f"override {item!r}")
+    # an error names the file and, where there are any, the overrides (the key may come from either)
+    where = str(p) if not overrides else f"{p} with --set {' '.join(overrides)}"
+    return config_from_mapping(data, where)
 
 
 def dump_config(config: ExperimentConfig) -> str:

@@ -6,10 +6,14 @@ all stages after; top-K also keeps the GT object voxels it missed for force_gt_e
 criterion gives the named loss terms, and their weighted sum (Eq. 9) is back-propagated under
 the configured precision, clipped and stepped with AdamW on a warm-up + cosine schedule.
 
-Reproducibility: the epoch's scene order comes from a generator seeded by (seed, epoch), the
-augmentation of a scene from (seed, epoch, scene), the Chamfer subset from (seed, step); the
-sparse engine sums in a fixed order. So a run resumed from a checkpoint at step s computes the
-same losses after s as the uninterrupted run, and the checkpoint records where it stood.
+Reproducibility: the epoch's scene order (and the DataLoader's seed) comes from a generator
+seeded by (seed, epoch), the augmentation of a scene from (seed, epoch, scene), the Chamfer subset
+from (seed, step); nothing draws from the global generators. The sparse engine sums in a fixed
+order, but torch's CPU backward of an indexed gather (index_put_ with accumulate) does not when it
+runs on several threads: with train.deterministic, fit() asks torch for its deterministic
+algorithms (for the run only; the process's setting is restored after). Then a run resumed from a
+checkpoint at step s computes the same losses after s as the uninterrupted run, and the
+checkpoint records where it stood.
 
 A loss term that is NaN or infinite stops the run (NonFiniteLoss) naming the term, the step and
 the scenes of the batch; the last checkpoint written stays the last good one. Rank, sampler and
@@ -18,6 +22,7 @@ training can wrap it without rework.
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import time
 from dataclasses import dataclass, field
@@ -64,6 +69,21 @@ def build_datasets(config: ExperimentConfig, objects: ObjectSet, device: str, li
     return train, val
 
 
+@contextlib.contextmanager
+def deterministic_algorithms(enabled: bool):
+    """torch's deterministic algorithms inside the block when `enabled`; the process's setting after."""
+    if not enabled:
+        yield
+        return
+    before = torch.are_deterministic_algorithms_enabled()
+    warn_only = torch.is_deterministic_algorithms_warn_only_enabled()
+    torch.use_deterministic_algorithms(True, warn_only=True)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(before, warn_only=warn_only)
+
+
 def lr_lambda(step: int, warmup: int, total: int, min_ratio: float) -> float:
     if warmup and step < warmup:
         return (step + 1) / warmup
@@ -93,8 +113,6 @@ class Trainer:
         tc = config.train
         torch.manual_seed(tc.seed)
         np.random.seed(tc.seed % 2**32)
-        if tc.deterministic:
-            torch.use_deterministic_algorithms(True, warn_only=True)
         self.objects, self.model_source = build_objects(config)
         self.objects = self.objects.to(self.device)
         self.model = SDT6D(config.model).to(self.device)
@@ -143,7 +161,7 @@ class Trainer:
         return path
 
     def _restore(self, path) -> None:
-        state = ckpt.load_checkpoint(path, map_location=self.device)
+        state = ckpt.load_checkpoint(path)  # on the CPU: load_state_dict moves tensors to the model's device
         ckpt.check_config(state, self.config, path, allow=ckpt.RESUMABLE_CHANGES)
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
@@ -156,8 +174,11 @@ class Trainer:
 
     # ------------------------------------------------------------------------------------------
     # one step
+    def epoch_generator(self, epoch: int) -> torch.Generator:
+        return torch.Generator().manual_seed(self.config.train.seed * 1_000_003 + epoch)
+
     def epoch_order(self, epoch: int) -> list[int]:
-        g = torch.Generator().manual_seed(self.config.train.seed * 1_000_003 + epoch)
+        g = self.epoch_generator(epoch)
         n = len(self.train_set)
         need = self.steps_per_epoch * self.config.train.batch_size
         reps = -(-need // n)
@@ -212,6 +233,10 @@ class Trainer:
     def fit(self, max_steps: int | None = None, time_limit: float | None = None) -> list[StepResult]:
         """Train until the configured epochs end, or `max_steps` more steps, or `time_limit`
         seconds have passed (a checkpoint is written when it stops early)."""
+        with deterministic_algorithms(self.config.train.deterministic):
+            return self._fit(max_steps, time_limit)
+
+    def _fit(self, max_steps: int | None, time_limit: float | None) -> list[StepResult]:
         from torch.utils.data import DataLoader
         from tqdm import tqdm
 
@@ -226,8 +251,10 @@ class Trainer:
         stopped = False
         while self.epoch < tc.epochs and not stopped:
             order = self.epoch_order(self.epoch)[self.step_in_epoch * tc.batch_size:]
+            # the loader's own generator: its base seed must not come from the global one, which
+            # a resumed run would then leave in another state than the uninterrupted run
             loader = DataLoader(self.train_set, batch_size=tc.batch_size, sampler=order, collate_fn=collate_scenes,
-                                num_workers=workers)
+                                num_workers=workers, generator=self.epoch_generator(self.epoch))
             for scenes in loader:
                 r = self.train_step(scenes, self.epoch)
                 self.global_step += 1

@@ -37,4 +37,5 @@ train:
   lr: 0.002
   warmup_steps: 2
   precision: fp32
+  deterministic: true  # exact resume on a multi-threaded CPU (train/loop.py)
   log_every: 1
