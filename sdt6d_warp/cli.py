@@ -1,7 +1,8 @@
 """The `sdt6d` command line: one sub-command per job, each implemented in its own module.
 
-  sdt6d demo   render a small multi-view bin scene, fuse it into a sparse TSDF, write PLY + PNG
-  sdt6d synth  generate a synthetic multi-view bin-picking dataset in BOP layout
+  sdt6d demo     the whole job on held-out synthetic scenes: fuse, predict, score (AP), picture + PLY
+  sdt6d synth    generate a synthetic multi-view bin-picking dataset in BOP layout
+  sdt6d fuse     one multi-view group of a BOP dataset fused (sparse TSDF or point cloud) as PLY / NPZ
   sdt6d train    train the network from a YAML config
   sdt6d predict  checkpoint + BOP dataset -> BOP results CSV
   sdt6d eval     score BOP-format pose estimates (BOP24 AP) against a BOP dataset (alias eval-bop)
@@ -16,8 +17,9 @@ import sys
 
 # name -> (module with `add_arguments(parser)` and `run(args)`, one-line help)
 COMMANDS = {
-    "demo": ("sdt6d_warp.demo", "render a multi-view bin scene, fuse it into a sparse TSDF, write PLY + PNG"),
+    "demo": ("sdt6d_warp.demo", "held-out synthetic bins: fuse, predict, score (AP), write overlay.png + fused.ply"),
     "synth": ("sdt6d_warp.data.synth_cli", "generate a synthetic multi-view bin-picking dataset (BOP layout)"),
+    "fuse": ("sdt6d_warp.fuse_cli", "fuse one multi-view group of a BOP dataset (sparse TSDF or point cloud) to PLY / NPZ"),
     "train": ("sdt6d_warp.train.train_cmd", "train SDT-6D from a YAML config (checkpoints, TensorBoard, validation)"),
     "predict": ("sdt6d_warp.train.predict_cmd", "run a checkpoint over a BOP dataset and write the BOP results CSV"),
     "eval": ("sdt6d_warp.metrics.eval_cli", "score BOP-format pose estimates (BOP24 AP: MSSD, MSPD, MSSD mm)"),

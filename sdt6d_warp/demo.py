@@ -1,225 +1,369 @@
-"""`sdt6d demo`: render a small multi-view bin scene, fuse it into a sparse TSDF, write PLY + PNG.
+"""`sdt6d demo`: the whole job on held-out synthetic bins, from nothing to printed AP and a picture.
 
-The scene is sdt6d_warp.data.bin_scene's: an open box (a floor and four walls) holding a few
-simple solids (boxes, cylinders, spheres from trimesh) resting on its floor, seen by cameras on a
-ring above it, all looking at the bin's centre. Depth is ray-cast with sdt6d_warp.data.render, fused with SparseTSDF.integrate_views
-(band activation, so the extracted surface has no gaps at block borders), and the surface is
-extracted at the TSDF's zero crossings. Outputs, in --out:
+  sdt6d demo [--out DIR] [--device cpu|cuda:0] [--scenes N] [--checkpoint FILE]
 
-  fused.ply   the extracted surface points with their normals (binary PLY, float32)
-  demo.png    the depth images beside a point-splat rendering of the fused surface, coloured
-              by normal direction
+1. Model: --checkpoint FILE, else the small checkpoint shipped in sdt6d_warp/pretrained/
+   (PRETRAINED: a weights-only file of train.checkpoint.export_model). Where none ships, the demo
+   trains a stand-in in-process (train.loop.Trainer on --fallback-config for --train-seconds)
+   and says so; the stand-in is kept as DIR/fallback_model.pt, which --checkpoint takes next time.
+2. Data: N scenes of a held-out seed (never the config's training or validation seed) from the
+   generator with the checkpoint's parts, cameras, image size and pile sizes, written in BOP
+   layout to DIR/dataset (data.synth.write_bop_dataset).
+3. Fuse + predict: each multi-view group read back from disk (train.data.BopScenes), fused as the
+   checkpoint's config says, the network, DBSCAN + aggregation, one batched ICP
+   (train.predict.Predictor.detect).
+4. Score: the BOP24 metrics of DIR/results.csv against DIR/dataset (metrics.bop_eval, as
+   `sdt6d eval` scores it): AP, AP25, AP25mm and the per-object table.
+5. Pictures: DIR/overlay.png (sdt6d_warp.overlay: estimates and GT over the reference view of
+   one scene, correct / wrong under MSSD < 0.2 x diameter) and DIR/fused.ply (that scene's
+   surface: the views' depth points averaged per voxel, which ICP refines against, in grey; and
+   the model points of the estimates drawn in overlay.png, one colour per instance).
 
-World frame: metres, z up, the bin's floor at z = 0 centred on the origin.
+Every file is written atomically (a temporary name, then a rename). Times printed at the end; a
+first run also compiles Warp's kernels (cached for later runs under $WARP_CACHE_PATH).
 """
 from __future__ import annotations
 
 import argparse
+import shutil
+import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
-from ._io import atomic_write_bytes
-from .data.bin_scene import BIN_SIZE, build_bin_scene, ring_cameras
+PRETRAINED = Path(__file__).resolve().parent / "pretrained" / "demo.pt"
+DEFAULT_SEED = 4242  # the held-out scenes; the shipped configs train on seed 0 and validate on 1000
+FALLBACK_STEPS = 300  # the stand-in's schedule: 1 RoI warm-up epoch + 2 joint epochs of 100 steps
 
 
-def write_ply(path: Path, points: np.ndarray, normals: np.ndarray) -> None:
-    """Binary little-endian PLY with float32 x y z nx ny nz, written to a temp name and renamed."""
-    points = np.asarray(points, dtype=np.float32).reshape(-1, 3)
-    normals = np.asarray(normals, dtype=np.float32).reshape(-1, 3)
-    header = (
-        "ply\nformat binary_little_endian 1.0\n"
-        f"element vertex {len(points)}\n"
-        "property float x\nproperty float y\nproperty float z\n"
-        "property float nx\nproperty float ny\nproperty float nz\nend_header\n"
-    ).encode("ascii")
-    body = np.concatenate([points, normals], axis=1).astype("<f4").tobytes()
-    atomic_write_bytes(path, header + body)
+class DemoError(Exception):
+    """A mistake in the arguments or the inputs, reported in one line (exit status 2)."""
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default demo_out)")
+    parser.add_argument("--device", default="cpu", help="cpu or cuda:N (default cpu)")
+    parser.add_argument("--scenes", type=int, default=4, help="held-out scenes to generate and score (default 4)")
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help=f"model file (default: the shipped {PRETRAINED.name}, else a stand-in trained here)")
+    parser.add_argument("--seed", type=int, default=DEFAULT_SEED,
+                        help=f"seed of the held-out scenes (default {DEFAULT_SEED})")
+    parser.add_argument("--show", type=int, default=0, help="which scene overlay.png and fused.ply show (default 0)")
+    parser.add_argument("--min-score", type=float, default=0.3,
+                        help="estimates drawn in the pictures score at least this (all are scored; default 0.3)")
+    parser.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"), default=None,
+                        help="camera image size instead of the checkpoint config's")
+    parser.add_argument("--fallback-config", default="cpu-small.yaml",
+                        help="config the stand-in trains when no checkpoint is there (default cpu-small.yaml)")
+    parser.add_argument("--train-seconds", type=float, default=180.0,
+                        help="time limit of the stand-in's training (default 180)")
+    parser.add_argument("--cpu-threads", type=int, default=1,
+                        help="torch threads on the CPU (default 1: the sparse layers gain little from more, and "
+                             "spinning threads slow shared cores)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
 # ---------------------------------------------------------------------------------------------
-# picture
+# the model
 # ---------------------------------------------------------------------------------------------
-def _colourise_depth(depth: np.ndarray, lo: float, hi: float) -> np.ndarray:
-    """Near = warm, far = cool; no-hit pixels black."""
-    valid = depth > 0
-    x = np.clip((depth - lo) / max(hi - lo, 1e-9), 0.0, 1.0)
-    # a short perceptual-ish ramp: yellow -> orange -> magenta -> blue
-    stops = np.array([[253, 231, 37], [245, 135, 48], [204, 71, 120], [126, 3, 168], [13, 8, 135]], dtype=np.float64)
-    pos = x * (len(stops) - 1)
-    i = np.clip(np.floor(pos).astype(int), 0, len(stops) - 2)
-    frac = (pos - i)[..., None]
-    rgb = stops[i] * (1 - frac) + stops[i + 1] * frac
-    rgb[~valid] = 0
-    return rgb.astype(np.uint8)
+def load_model(path: Path, device):
+    """(SDT6D in eval mode on `device`, ExperimentConfig, global step) of a checkpoint: a
+    weights-only export (export_model, float16 weights) or a full training checkpoint."""
+    from .model.sdt6d import SDT6D
+    from .train.checkpoint import load_checkpoint, model_state_float32
+    from .train.config import config_from_mapping
+
+    state = load_checkpoint(path, map_location=device)
+    missing = [k for k in ("model", "config") if k not in state]
+    if missing:
+        raise DemoError(f"checkpoint {path}: no {' or '.join(missing)} entry (not an sdt6d checkpoint)")
+    config = config_from_mapping(state["config"], f"{path}: config")
+    model = SDT6D(config.model).to(device)
+    model.load_state_dict(model_state_float32(state["model"]))
+    return model.eval(), config, int(state.get("global_step", 0))
 
 
-def splat_points(points: np.ndarray, normals: np.ndarray, K: np.ndarray, T_w2c: np.ndarray, width: int,
-                 height: int, radius: int = 1) -> np.ndarray:
-    """Render points as small z-buffered squares, coloured by normal and shaded by a headlight."""
-    img = np.full((height, width, 3), 24, dtype=np.uint8)
-    if len(points) == 0:
-        return img
-    pc = points @ T_w2c[:3, :3].T + T_w2c[:3, 3]
-    z = pc[:, 2]
-    ok = z > 1e-6
-    pc, z, nrm = pc[ok], z[ok], normals[ok]
-    u = np.round(K[0, 0] * pc[:, 0] / z + K[0, 2]).astype(np.int64)
-    v = np.round(K[1, 1] * pc[:, 1] / z + K[1, 2]).astype(np.int64)
-    n_cam = nrm @ T_w2c[:3, :3].T
-    view_dir = -pc / np.linalg.norm(pc, axis=1, keepdims=True)
-    shade = np.clip(np.abs(np.sum(n_cam * view_dir, axis=1)), 0.0, 1.0)
-    base = 0.5 * (nrm + 1.0)
-    colour = (255 * base * (0.35 + 0.65 * shade[:, None])).clip(0, 255).astype(np.uint8)
-    zbuf = np.full(height * width, np.inf)
-    order = np.argsort(-z)  # far first, so nearer points overwrite
-    for du in range(-radius, radius + 1):
-        for dv in range(-radius, radius + 1):
-            uu, vv = u[order] + du, v[order] + dv
-            inside = (uu >= 0) & (uu < width) & (vv >= 0) & (vv < height)
-            idx = vv[inside] * width + uu[inside]
-            zz = z[order][inside]
-            cc = colour[order][inside]
-            # later (nearer) writes win within one pass; keep the nearest across passes
-            closer = zz < zbuf[idx]
-            idx, zz, cc = idx[closer], zz[closer], cc[closer]
-            zbuf[idx] = zz
-            img.reshape(-1, 3)[idx] = cc
-    return img
+def train_stand_in(config_name: str, seconds: float, device, out: Path, progress: bool):
+    """Train `config_name` for at most `seconds` (FALLBACK_STEPS steps, no validation); export it
+    to out/fallback_model.pt. Returns (model, config, steps done, path)."""
+    import tempfile
+
+    from .train.checkpoint import export_model
+    from .train.config import load_config
+    from .train.loop import Trainer
+
+    per_epoch = FALLBACK_STEPS // 3
+    config = load_config(config_name, ["train.epochs=3", "train.roi_warmup_epochs=1", "data.val_scenes=0",
+                                       f"train.steps_per_epoch={per_epoch}", f"train.warmup_steps={per_epoch // 2}"])
+    with tempfile.TemporaryDirectory(prefix="sdt6d-demo-train-") as tmp:
+        trainer = Trainer(config, tmp, device, progress=progress, tensorboard=False)
+        began = time.perf_counter()
+        trainer.fit(time_limit=seconds)
+        took = time.perf_counter() - began
+    path = out / "fallback_model.pt"
+    extra = {"note": f"demo stand-in: {config_name} trained {trainer.global_step} steps in {took:.0f} s on {device}"}
+    export_model(trainer.state(), path, extra=extra)
+    return trainer.model.eval(), config, trainer.global_step, path
 
 
-def make_picture(depths: list, points: np.ndarray, normals: np.ndarray, K_view: np.ndarray,
-                 T_view: np.ndarray, size: tuple, title_lines: list) -> "object":
-    from PIL import Image, ImageDraw
+def _model(args, device, out: Path, progress: bool):
+    """(model, config, a line naming where it came from)."""
+    path = args.checkpoint if args.checkpoint is not None else (PRETRAINED if PRETRAINED.is_file() else None)
+    if path is not None:
+        if not path.is_file():
+            raise DemoError(f"--checkpoint {path}: no such file")
+        model, config, step = load_model(path, device)
+        return model, config, f"checkpoint {path.name} (step {step})"
+    print(f"NOTE: no pretrained checkpoint ships with this install ({PRETRAINED} is missing),\n"
+          f"      so the demo trains a stand-in now: {args.fallback_config} for at most {args.train_seconds:g} s on "
+          f"{device}.\n      Its figures are those of minutes of training, below what a trained model reaches.",
+          flush=True)
+    began = time.perf_counter()
+    model, config, steps, saved = train_stand_in(args.fallback_config, args.train_seconds, device, out, progress)
+    print(f"stand-in trained: {steps} steps in {time.perf_counter() - began:.0f} s; saved as {saved} "
+          f"(--checkpoint {saved} reuses it)", flush=True)
+    return model, config, f"STAND-IN trained {steps} steps here ({args.fallback_config}; no pretrained checkpoint)"
 
-    W, H = size
-    n = len(depths)
-    cols = 2 if n > 1 else 1
-    rows = (n + cols - 1) // cols
-    thumb_w = W // cols
-    thumb_h = int(round(thumb_w * depths[0].shape[0] / depths[0].shape[1]))
-    grid_h = rows * thumb_h
-    panel_h = max(grid_h, H)
-    header = 22 * len(title_lines) + 12
-    canvas = Image.new("RGB", (W * 2 + 12, panel_h + header + 24), (16, 16, 16))
-    draw = ImageDraw.Draw(canvas)
-    for k, line in enumerate(title_lines):
-        draw.text((10, 8 + 22 * k), line, fill=(235, 235, 235))
-    valid = np.concatenate([d[d > 0] for d in depths]) if any((d > 0).any() for d in depths) else np.array([0.0, 1.0])
-    lo, hi = np.percentile(valid, 1), np.percentile(valid, 99)
-    for i, d in enumerate(depths):
-        im = Image.fromarray(_colourise_depth(d, lo, hi)).resize((thumb_w - 4, thumb_h - 4), Image.BILINEAR)
-        x0, y0 = (i % cols) * thumb_w + 2, header + (i // cols) * thumb_h + 2
-        canvas.paste(im, (x0, y0))
-        draw.text((x0 + 6, y0 + 4), f"depth view {i}", fill=(255, 255, 255))
-    render = splat_points(points, normals, K_view, T_view, W, H)
-    canvas.paste(Image.fromarray(render), (W + 12, header))
-    draw.text((W + 18, header + 4), "fused TSDF surface (colour = normal)", fill=(255, 255, 255))
-    draw.text((10, panel_h + header + 4), f"depth {lo:.3f} m (yellow) .. {hi:.3f} m (blue); black = no return",
-              fill=(200, 200, 200))
-    return canvas
+
+# ---------------------------------------------------------------------------------------------
+# data
+# ---------------------------------------------------------------------------------------------
+class _Ticking:
+    """A SceneGenerator whose generate() also ticks a progress bar (write_bop_dataset calls it
+    once per scene); every other attribute is the generator's."""
+
+    def __init__(self, generator, bar):
+        self._generator, self._bar = generator, bar
+
+    def __getattr__(self, name):
+        return getattr(self._generator, name)
+
+    def generate(self, *args, **kwargs):
+        scene = self._generator.generate(*args, **kwargs)
+        self._bar.update(1)
+        return scene
+
+
+def write_dataset(config, root: Path, seed: int, count: int, device, library, progress: bool) -> None:
+    """`count` scenes of `seed` from the generator the config trains on, in BOP layout (split
+    test) under `root`; a dataset an earlier demo wrote there is replaced."""
+    from tqdm import tqdm
+
+    from .data.synth import write_bop_dataset
+    from .train.data import SyntheticScenes
+
+    if root.exists():
+        if not (root / "synth_info.json").is_file():
+            raise DemoError(f"{root} exists and is not a dataset the demo wrote; choose another --out")
+        shutil.rmtree(root)
+    gen_device = str(device) if str(device).startswith("cuda") else "cpu"
+    generator = SyntheticScenes(config.data, seed, count, gen_device, library).generator
+    with tqdm(total=count, desc="generate", unit="scene", disable=not progress, leave=False) as bar:
+        write_bop_dataset(_Ticking(generator, bar), root, count, seed, split="test")
+
+
+# ---------------------------------------------------------------------------------------------
+# pictures
+# ---------------------------------------------------------------------------------------------
+def _palette(n: int) -> np.ndarray:
+    """n distinct saturated colours (uint8), by the golden angle around the hue circle."""
+    import colorsys
+
+    return np.array([[int(255 * c) for c in colorsys.hsv_to_rgb((0.61803 * k) % 1.0, 0.75, 1.0)] for k in range(n)],
+                    dtype=np.uint8).reshape(-1, 3)
+
+
+def write_fused_ply(path: Path, scene_points: np.ndarray, drawn: list, obj_ids, correct) -> None:
+    """The scene's surface points (grey, lighter higher up) and each drawn estimate's model points
+    in its own colour; properties instance (-1: scene), obj_id (0: scene), correct (1 / 0)."""
+    from .fuse_cli import write_point_file
+
+    scene_points = np.asarray(scene_points, np.float32).reshape(-1, 3)
+    z = scene_points[:, 2]
+    lo, hi = (np.percentile(z, 1), np.percentile(z, 99)) if len(z) else (0.0, 1.0)
+    grey = (90 + 130 * np.clip((z - lo) / max(hi - lo, 1e-6), 0, 1)).astype(np.uint8)
+    parts, colours, inst, obj, ok = [scene_points], [np.repeat(grey[:, None], 3, 1)], [np.full(len(z), -1)], \
+        [np.zeros(len(z))], [np.zeros(len(z))]
+    for k, (d, c, o, good) in enumerate(zip(drawn, _palette(len(drawn)), obj_ids, correct)):
+        p = d.points @ d.pose[:3, :3].T + d.pose[:3, 3]
+        parts.append(p)
+        colours.append(np.repeat(c[None], len(p), 0))
+        inst.append(np.full(len(p), k))
+        obj.append(np.full(len(p), int(o)))
+        ok.append(np.full(len(p), int(good)))
+    rgb = np.concatenate(colours).astype(np.uint8)
+    write_point_file(path, np.concatenate(parts), {
+        "red": rgb[:, 0], "green": rgb[:, 1], "blue": rgb[:, 2], "instance": np.concatenate(inst).astype(np.int32),
+        "obj_id": np.concatenate(obj).astype(np.int32), "correct": np.concatenate(ok).astype(np.uint8)},
+        meta={"sdt6d demo": "scene surface (instance -1) and estimated poses' model points, world frame, metres"})
+
+
+def draw_scene(out: Path, sample, detections: dict, models: dict, points_by_obj: dict, fused_points, min_score: float,
+               header: list, ap_line: str) -> tuple[int, int, int, int]:
+    """overlay.png and fused.ply of one scene; returns (correct, drawn estimates, found, counted GT)."""
+    from .metrics.bop_ap import VISIB_GT_MIN
+    from .overlay import DEFAULT_THRESHOLD, GREEN, GREY, RED, Drawn, match_estimates, overlay_image, save_png
+
+    keep = np.flatnonzero(np.asarray(detections["scores"]) >= min_score)
+    obj_ids = np.asarray(detections["obj_ids"])[keep]
+    scores = np.asarray(detections["scores"])[keep]
+    poses = np.asarray(detections["poses"], np.float64).reshape(-1, 4, 4)[keep]
+    match = match_estimates(obj_ids, scores, poses, sample.obj_ids, sample.poses_m2w, models, DEFAULT_THRESHOLD)
+    ref = sample.reference_view
+    visib = np.nan_to_num(sample.visib_fract[:, ref], nan=1.0)
+    counted = visib >= VISIB_GT_MIN
+    est = [Drawn(points_by_obj[int(o)], p, GREEN if c else RED, f"{int(o)} s{s:.2f} e{e:.2f}".replace("einf", "e-"))
+           for o, s, p, c, e in zip(obj_ids, scores, poses, match.correct, match.error)]
+    gt = [Drawn(points_by_obj[int(o)], p, (GREEN if f else RED) if n else GREY, f"{int(o)}")
+          for o, p, f, n in zip(sample.obj_ids, sample.poses_m2w, match.found, counted)]
+    n_ok, n_found = int(match.correct.sum()), int((match.found & counted).sum())
+    title = header + [f"this scene: {n_ok} of {len(est)} estimates correct, {n_found} of {int(counted.sum())} "
+                      f"counted GT found   |   {ap_line}"]
+    panels = [f"estimates with score >= {min_score:g} ({len(est)} of {len(detections['scores'])})",
+              f"ground truth ({len(gt)} objects)"]
+    legend = [f"Estimates: green correct, MSSD < {DEFAULT_THRESHOLD:g} x diameter over the part's symmetries "
+              f"(BOP's MSSD thresholds run 0.05 .. 0.5); red wrong. Label: obj_id, s score, e MSSD / diameter.",
+              f"GT: green found by a correct estimate, red missed, grey less than {VISIB_GT_MIN:.0%} visible (BOP does "
+              f"not count it).  Fill: model points in front of the measured surface; outline: the whole model."]
+    image = overlay_image(sample.depths[ref], sample.Ks[ref], sample.T_w2c[ref], est, gt, title, panels, legend)
+    save_png(image, out / "overlay.png")
+    write_fused_ply(out / "fused.ply", fused_points, est, obj_ids, match.correct)
+    return n_ok, len(est), n_found, int(counted.sum())
+
+
+def _drawing_points(dataset, obj_ids, count: int = 4000) -> dict:
+    """{obj_id: (count, 3)} dense surface samples of the dataset's models (metres, seeded)."""
+    from .data.pile import surface_samples
+
+    rng = np.random.default_rng(0)
+    return {int(o): surface_samples(*dataset.model(int(o)), count, rng) for o in sorted(set(obj_ids))}
 
 
 # ---------------------------------------------------------------------------------------------
 # the command
 # ---------------------------------------------------------------------------------------------
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", required=True, type=Path, help="output folder (created if missing)")
-    parser.add_argument("--device", default="cpu", help="cpu or cuda:N (default cpu)")
-    parser.add_argument("--views", type=int, default=4, help="number of cameras (default 4)")
-    parser.add_argument("--voxel-size", type=float, default=0.002, help="TSDF voxel size in metres (default 0.002)")
-    parser.add_argument("--width", type=int, default=640, help="image width in pixels (default 640)")
-    parser.add_argument("--height", type=int, default=512, help="image height in pixels (default 512)")
-    parser.add_argument("--trunc", type=float, default=0.016,
-                        help="TSDF truncation distance in metres (default 0.016, 8 voxels of 2 mm)")
-    parser.add_argument("--objects", type=int, default=7, help="number of solids in the bin (default 7)")
-    parser.add_argument("--seed", type=int, default=0, help="scene seed (default 0)")
+def _check(args) -> str:
+    from .train.cli import UsageError, check_device
+
+    if args.scenes < 1:
+        raise DemoError(f"--scenes must be at least 1, got {args.scenes}")
+    if not 0 <= args.show < args.scenes:
+        raise DemoError(f"--show must be a scene index in 0..{args.scenes - 1}, got {args.show}")
+    if args.image_size is not None and min(args.image_size) < 16:
+        raise DemoError(f"--image-size must be at least 16 x 16 pixels, got {args.image_size}")
+    if not args.train_seconds > 0 or args.cpu_threads < 1:
+        raise DemoError("--train-seconds must be positive and --cpu-threads at least 1")
+    try:
+        return check_device(args.device)
+    except UsageError as exc:
+        raise DemoError(str(exc)) from None
 
 
 def run(args: argparse.Namespace) -> int:
-    from . import _arrays
-    from .data.render import MeshScene, render_depth
-    from .tsdf import SparseTSDF
+    try:
+        return _run(args)
+    except DemoError as exc:
+        print(f"sdt6d demo: {exc}", file=sys.stderr)
+        return 2
 
-    if args.views < 1:
-        raise SystemExit("--views must be at least 1")
-    if not args.voxel_size > 0:
-        raise SystemExit("--voxel-size must be positive (metres)")
-    if not args.trunc >= args.voxel_size:
-        raise SystemExit("--trunc must be at least one voxel (metres)")
-    if args.width < 16 or args.height < 16:
-        raise SystemExit("--width and --height must be at least 16 pixels")
-    device = _arrays.normalize_device(args.device)
+
+def _run(args: argparse.Namespace) -> int:
+    import torch
+    from tqdm import tqdm
+
+    from .metrics.bop_eval import eval_models, evaluate_results_csv
+    from .metrics.report import bop_table
+    from .metrics.results_io import write_bop_results, write_scores_json
+    from .metrics.sample_eval import detections_to_estimates
+    from .model.config import ConfigError
+    from .train.data import BopScenes
+    from .train.loop import build_objects
+    from .train.predict import Predictor
+
+    device = _check(args)
+    if device == "cpu":
+        torch.set_num_threads(args.cpu_threads)
+    progress = not args.no_progress
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    timings = []
-
-    def step(name, t0):
-        dt = time.perf_counter() - t0
-        timings.append((name, dt))
-        print(f"  {name:<28s} {1000 * dt:9.1f} ms", flush=True)
-
-    print(f"sdt6d demo: {args.views} views of {args.width}x{args.height}, voxel {1000 * args.voxel_size:g} mm, "
-          f"device {device}")
-    t0 = time.perf_counter()
-    scene = build_bin_scene(args.seed, args.objects)
-    mesh = MeshScene(scene.vertices, scene.faces, scene.face_instance, device=device)
-    step(f"scene ({len(scene.names) - 1} solids, {len(scene.faces)} triangles)", t0)
-
-    Ks, Ts = ring_cameras(args.views, args.width, args.height)
-    t0 = time.perf_counter()
-    depths, _instances = render_depth(mesh, Ks, Ts, [(args.width, args.height)] * args.views)
-    step("ray-cast depth", t0)
-
-    volume = SparseTSDF(args.voxel_size, block_resolution=8, trunc_voxels=args.trunc / args.voxel_size, activation="band",
-                        initial_blocks=_blocks_for(args.voxel_size), device=device)
-    stack = np.stack(depths)
-    t0 = time.perf_counter()
-    volume.integrate_views(stack, Ks, Ts, depth_scale=1.0, depth_max=2.0)
-    step(f"TSDF fusion ({volume.num_blocks} blocks)", t0)
+    times = {}
+    began = time.perf_counter()
+    print(f"sdt6d demo: device {device}, {args.scenes} held-out scenes (seed {args.seed}), output in {out}/",
+          flush=True)
 
     t0 = time.perf_counter()
-    points, normals = volume.extract_point_cloud(weight_threshold=1.0)
-    step(f"surface extraction ({len(points)} points)", t0)
+    try:
+        model, config, source = _model(args, device, out, progress)
+    except (ConfigError, FileNotFoundError, ValueError) as exc:
+        raise DemoError(str(exc)) from None
+    times["model"] = time.perf_counter() - t0
+    d = config.data
+    if d.source != "synthetic":
+        raise DemoError(f"the checkpoint was trained on {d.source!r} data; the demo needs one trained on synthetic "
+                        f"scenes")
+    if args.seed in (d.train_seed, d.val_seed):
+        raise DemoError(f"--seed {args.seed} is the config's training or validation seed; choose a held-out one")
+    # the checkpoint's rig, unless --image-size says otherwise; no cache of fused inputs
+    config.data = d = replace(d, image_size=tuple(args.image_size or d.image_size), cache_dir=None)
+    objects, library = build_objects(config)
+    m = config.model
+    print(f"model: {source}; {m.representation} input at {m.voxel_size * 1e3:g} mm, "
+          f"{sum(p.numel() for p in model.parameters()) / 1e6:.2f} M parameters; parts: "
+          + ", ".join(f"{p.obj_id} {p.name}" for p in library.parts), flush=True)
 
     t0 = time.perf_counter()
-    write_ply(out / "fused.ply", points, normals)
-    K_view, T_view = _overview_camera(640, 512)
-    lines = [f"sdt6d demo: {args.views} ray-cast depth views ({args.width}x{args.height}) fused into a sparse TSDF",
-             f"voxel {1000 * args.voxel_size:g} mm, truncation {1000 * args.trunc:g} mm, {volume.num_blocks} blocks "
-             f"of 8^3, {len(points)} surface points"]
-    picture = make_picture(depths, np.asarray(points), np.asarray(normals), K_view, T_view, (640, 512), lines)
-    _save_png(picture, out / "demo.png")
-    step("write fused.ply + demo.png", t0)
-    total = sum(dt for _, dt in timings)
-    print(f"  {'total':<28s} {1000 * total:9.1f} ms")
-    print(f"wrote {out / 'fused.ply'} and {out / 'demo.png'}")
-    print("(a first run's times include Warp's one-time kernel compilation; later runs load the "
-          "kernels from its cache, $WARP_CACHE_PATH)")
+    root = out / "dataset"
+    write_dataset(config, root, args.seed, args.scenes, device, library, progress)
+    times["data"] = time.perf_counter() - t0
+    print(f"data: {args.scenes} scenes, {d.cameras} cameras of {d.image_size[0]}x{d.image_size[1]}, "
+          f"{d.num_objects[0]}..{d.num_objects[1]} parts a bin, written to {root}/ (BOP layout)", flush=True)
+
+    t0 = time.perf_counter()
+    scenes = BopScenes(replace(d, root=str(root), sensors=None), "test", objects)
+    predictor = Predictor(model, objects.to(device), config, device)
+    estimates, seconds, shown = [], [], None
+    for i in tqdm(range(len(scenes)), desc="fuse + predict", unit="scene", disable=not progress, leave=False):
+        scene = scenes[i]
+        per_scene, sec, (batch, _out) = predictor.detect([scene])
+        estimates += detections_to_estimates([scene.sample], per_scene, [sec])
+        seconds.append(sec)
+        if i == args.show:
+            shown = (scene.sample, per_scene[0], batch.fused[0].icp_points.cpu().numpy())
+    write_bop_results(out / "results.csv", estimates, unit="m")
+    times["predict"] = time.perf_counter() - t0
+    print(f"predict: {len(estimates)} estimates, {np.median(seconds):.2f} s a scene (fusion, network, DBSCAN, ICP; "
+          f"median of {len(seconds)})", flush=True)
+
+    t0 = time.perf_counter()
+    with tqdm(total=1, desc="score (BOP24)", disable=not progress, leave=False) as bar:
+        scores = evaluate_results_csv(root, out / "results.csv", split="test")
+        bar.update(1)
+    times["score"] = time.perf_counter() - t0
+    ap_line = f"{args.scenes} scenes: AP {scores['AP']:.3f}  AP25 {scores['AP25']:.3f}  AP25mm {scores['AP25mm']:.3f}"
+
+    t0 = time.perf_counter()
+    sample, detections, fused_points = shown
+    header = [f"SDT-6D on held-out synthetic bin {sample.scene_id} (seed {args.seed}), reference camera "
+              f"{sample.sensors[sample.reference_view]}, {sample.num_views} views fused ({m.representation}, "
+              f"{m.voxel_size * 1e3:g} mm)", f"model: {source}"]
+    models = eval_models(scenes.dataset, sample.obj_ids)
+    points = _drawing_points(scenes.dataset, list(sample.obj_ids) + list(np.asarray(detections["obj_ids"])))
+    n_ok, n_drawn, n_found, n_counted = draw_scene(out, sample, detections, models, points, fused_points,
+                                                   args.min_score, header, ap_line)
+    times["pictures"] = time.perf_counter() - t0
+    times["total"] = time.perf_counter() - began
+    scores["demo"] = {"model": source, "device": device, "seed": args.seed, "scenes": args.scenes,
+                      "shown_scene": args.show, "seconds": times, "seconds_per_scene": float(np.median(seconds))}
+    write_scores_json(out / "scores.json", scores)
+
+    print()
+    print(bop_table(scores))
+    print(f"scene {sample.scene_id} in the pictures: {n_ok} of {n_drawn} estimates with score >= {args.min_score:g} "
+          f"correct (MSSD < 0.2 x diameter), {n_found} of {n_counted} counted GT found")
+    print("times: " + ", ".join(f"{k} {v:.1f} s" for k, v in times.items()))
+    print(f"wrote {out}/results.csv, scores.json, overlay.png, fused.ply"
+          + (", fallback_model.pt" if (out / "fallback_model.pt").is_file() and "STAND-IN" in source else "")
+          + f" and the dataset in {root}/")
     return 0
-
-
-def _blocks_for(voxel_size: float) -> int:
-    # the bin's surfaces with a +-8-voxel band, with room to spare: the volume starts this large
-    # instead of growing to it during the timed fusion
-    block = 8 * voxel_size
-    area = 2.0 * (BIN_SIZE[0] + 0.1) * (BIN_SIZE[1] + 0.1)
-    return int(min(max(6 * area / block ** 2, 4096), 1 << 20))
-
-
-def _overview_camera(width: int, height: int):
-    from .data.render import look_at
-
-    f = 0.95 * width
-    K = np.array([[f, 0.0, (width - 1) / 2], [0.0, f, (height - 1) / 2], [0.0, 0.0, 1.0]])
-    T = look_at((0.42, -0.46, 0.48), (0.0, 0.0, 0.02))
-    return K, T
-
-
-def _save_png(image, path: Path) -> None:
-    import io
-
-    buf = io.BytesIO()
-    image.save(buf, format="PNG")
-    atomic_write_bytes(path, buf.getvalue())
