@@ -89,22 +89,32 @@ def gt_seeds(sample, objects: ObjectSet, device, seed: int = 0) -> Detections:
                       torch.as_tensor(sample.obj_ids, device=device), torch.ones(n, device=device), p, p.clone())
 
 
-def load(checkpoint, representation: str, voxel: float, num_classes: int, device):
-    """(SDT6D in eval mode, DecodeConfig): a checkpoint's, or untrained at the default ModelConfig."""
-    if checkpoint is None:
-        cfg = ModelConfig(representation=representation, voxel_size=voxel, num_classes=num_classes)
-        return SDT6D(cfg).to(device).eval(), DecodeConfig()
+def load_models(args, device):
+    """({representation: (SDT6D in eval mode, DecodeConfig)}, PartLibrary, ObjectSet): a
+    checkpoint's model (its config sets the input, the voxel size and the parts), or untrained
+    ones at the default ModelConfig for every representation asked for."""
+    if args.checkpoint is None:
+        lib = PartLibrary()
+        models = {r: (SDT6D(ModelConfig(representation=r, voxel_size=args.voxel, num_classes=len(lib))), DecodeConfig())
+                  for r in args.representations.split(",")}
+        return {r: (m.to(device).eval(), d) for r, (m, d) in models.items()}, lib, ObjectSet.from_part_library(lib)
     from sdt6d_warp.train.checkpoint import load_checkpoint, model_state_float32
     from sdt6d_warp.train.config import config_from_mapping
 
-    state = load_checkpoint(checkpoint, map_location=device)
-    config = config_from_mapping(state["config"], f"{checkpoint}: config")
+    state = load_checkpoint(args.checkpoint, map_location=device)
+    config = config_from_mapping(state["config"], f"{args.checkpoint}: config")
+    if config.data.source != "synthetic":
+        raise SystemExit(f"{args.checkpoint}: trained on {config.data.source!r} data; the benchmark generates its "
+                         "scenes from the parts of a synthetic config")
     model = SDT6D(config.model).to(device)
     model.load_state_dict(model_state_float32(state["model"]))
-    return model.eval(), config.decode
+    args.voxel = config.model.voxel_size
+    lib = PartLibrary(config.data.parts)
+    objects = ObjectSet.from_part_library(lib, config.targets.model_points, config.targets.rot_points)
+    return {config.model.representation: (model.eval(), config.decode)}, lib, objects
 
 
-def run_scene(name, sample, lib, objects, args, device):
+def run_scene(name, sample, models, objects, args, device):
     sizes = sample.image_sizes
     pixels = sum(w * h for w, h in sizes)
     rig = " + ".join(f"{sizes.count(s)}x{s[0]}x{s[1]}" for s in dict.fromkeys(sizes))
@@ -115,12 +125,8 @@ def run_scene(name, sample, lib, objects, args, device):
             f"{'fwd':>5} {'post':>5} {'total':>5} s")
     print(head)
     print("-" * len(head))
-    for representation in args.representations.split(","):
-        model, decode_cfg = load(args.checkpoint, representation, args.voxel, len(lib), device)
+    for representation, (model, decode_cfg) in models.items():
         m = model.config
-        if m.representation != representation:
-            print(f"{representation:>5} skipped: the checkpoint takes {m.representation} input")
-            continue
         fuser = SceneFuser(representation, m.voxel_size, device, m.tsdf_max_abs_phi)
 
         def fuse():
@@ -149,7 +155,7 @@ def run_scene(name, sample, lib, objects, args, device):
         print(f"{representation:>5} {len(x):>8} {coarse:>13} {len(out.lifted_index):>8} {len(out.selected):>6} "
               f"{votes:>6} {det_text} | {t_fuse:7.3f} {t_fwd:7.3f} {t_dec:7.3f} {t_icp:7.3f} {post:7.3f} "
               f"{t_fuse + t_fwd + post:7.3f}   |       {pf:6.2f} {pw:5.2f} {pp:5.2f} {pf + pw + pp:5.2f}")
-        del model, out, x, fused
+        del out, x, fused
         if device.type == "cuda":
             torch.cuda.empty_cache()
 
@@ -162,7 +168,8 @@ def main() -> None:
     ap.add_argument("--voxel", type=float, default=0.002, help="voxel size in metres (default 0.002)")
     ap.add_argument("--image-scale", type=float, default=1.0, help="scale every image size (a quick small run)")
     ap.add_argument("--objects", type=int, default=None, help="parts in the bin (default: the generator's 20-35)")
-    ap.add_argument("--checkpoint", default=None, help="a trained model (its config sets the input and voxel size)")
+    ap.add_argument("--checkpoint", default=None,
+                    help="a trained model of a synthetic config (its config sets the input, voxel size and parts)")
     ap.add_argument("--precision", default="fp32", choices=["fp32", "bf16"], help="forward precision on CUDA")
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--warmup", type=int, default=1)
@@ -173,8 +180,8 @@ def main() -> None:
     if device.type == "cpu":
         torch.set_num_threads(args.cpu_threads)
     torch.manual_seed(args.seed)
-    lib = PartLibrary()
-    objects = ObjectSet.from_part_library(lib).to(device)
+    models, lib, objects = load_models(args, device)
+    objects = objects.to(device)
     print(f"device: {device_name(str(device))}; torch {torch.__version__}, warp {wp.__version__}"
           + (f", {args.cpu_threads} torch thread(s)" if device.type == "cpu" else f", forward {args.precision}"))
     print(f"model: {args.checkpoint or 'untrained SDT6D, default ModelConfig (the RoI head keeps everything)'}; "
@@ -186,7 +193,7 @@ def main() -> None:
         gen = SceneGenerator(library=lib, rig=CameraRig(num_cameras=len(sizes), image_sizes=tuple(sizes)),
                              num_objects=args.objects if args.objects else (20, 35), device=gen_device)
         sample = gen.generate(seed=args.seed).sample
-        run_scene(name, sample, lib, objects, args, device)
+        run_scene(name, sample, models, objects, args, device)
     print("\npaper: SDT-6D on an RTX 5090, IPD scenes at 2 mm (reported, not run here); post = decode + ICP")
 
 

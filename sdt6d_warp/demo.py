@@ -171,8 +171,8 @@ def _palette(n: int) -> np.ndarray:
     """n distinct saturated colours (uint8), by the golden angle around the hue circle."""
     import colorsys
 
-    return np.array([[int(255 * c) for c in colorsys.hsv_to_rgb((0.61803 * k) % 1.0, 0.75, 1.0)] for k in range(n)],
-                    dtype=np.uint8).reshape(-1, 3)
+    hues = (0.12 + 0.61803 * np.arange(n)) % 1.0  # from orange, so the first is not the overlay's red
+    return np.array([[int(255 * c) for c in colorsys.hsv_to_rgb(h, 0.75, 1.0)] for h in hues], np.uint8).reshape(-1, 3)
 
 
 def write_fused_ply(path: Path, scene_points: np.ndarray, drawn: list, obj_ids, correct) -> None:
@@ -287,6 +287,8 @@ def _run(args: argparse.Namespace) -> int:
         torch.set_num_threads(args.cpu_threads)
     progress = not args.no_progress
     out = Path(args.out)
+    if out.exists() and not out.is_dir():
+        raise DemoError(f"--out {out}: exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
     times = {}
     began = time.perf_counter()
