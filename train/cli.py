@@ -40,6 +40,24 @@ def add_train_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-steps", type=int, default=None, help="stop after this many steps (checkpoint kept)")
     p.add_argument("--time-limit", type=float, default=None, help="stop after this many seconds (checkpoint kept)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--gpus", type=int, default=1,
+                   help="GPUs of this host for data-parallel training (starts torchrun with one process each)")
+
+
+def _train_argv(args) -> list[str]:
+    """The arguments of one torchrun process: the same run, without --gpus."""
+    argv = ["--config", str(args.config), "--out", str(args.out), "--device", "cuda"]
+    if args.resume:
+        argv += ["--resume", str(args.resume)]
+    for item in args.overrides:
+        argv += ["--set", item]
+    if args.max_steps is not None:
+        argv += ["--max-steps", str(args.max_steps)]
+    if args.time_limit is not None:
+        argv += ["--time-limit", str(args.time_limit)]
+    if args.no_progress:
+        argv.append("--no-progress")
+    return argv
 
 
 def run_train(args) -> int:
@@ -47,19 +65,30 @@ def run_train(args) -> int:
 
     from .checkpoint import CheckpointError
     from .config import load_config
+    from .distributed import cleanup, from_environment, launch, setup
     from .loop import NonFiniteLoss, Trainer
 
+    if args.gpus > 1 and not from_environment().enabled:
+        import torch
+
+        if not torch.cuda.is_available() or torch.cuda.device_count() < args.gpus:
+            found = torch.cuda.device_count() if torch.cuda.is_available() else 0
+            print(f"sdt6d train: --gpus {args.gpus}: this host has {found} CUDA device(s)", file=sys.stderr)
+            return 2
+        return launch(args.gpus, _train_argv(args))
     try:
         device = check_device(args.device)
         config = load_config(args.config, args.overrides)
         if args.resume is not None and not Path(args.resume).is_file():
             raise UsageError(f"--resume {args.resume}: no such checkpoint")
-        trainer = Trainer(config, args.out, device, resume=args.resume, progress=not args.no_progress)
+        ctx, device = setup(device)
+        trainer = Trainer(config, args.out, device, resume=args.resume, progress=not args.no_progress, dist_ctx=ctx)
     except (UsageError, ConfigError, CheckpointError, FileNotFoundError) as exc:
         print(f"sdt6d train: {exc}", file=sys.stderr)
         return 2
     try:
         trainer.fit(max_steps=args.max_steps, time_limit=args.time_limit)
+        cleanup()
     except NonFiniteLoss as exc:
         last = trainer.out_dir / "last.pt"
         kept = f"last good checkpoint {last}" if last.is_file() else "no checkpoint was written"

@@ -38,6 +38,7 @@ from sdt6d_warp.model.sdt6d import SDT6D
 
 from . import checkpoint as ckpt
 from .config import ExperimentConfig, dump_config
+from .distributed import DistributedContext, broadcast_from_main, gather_to_main, shard
 from .data import Batcher, BopScenes, SyntheticScenes, collate_scenes, environment_workers, part_library
 
 
@@ -117,12 +118,14 @@ class StepResult:
 
 class Trainer:
     def __init__(self, config: ExperimentConfig, out_dir: str | Path, device: str = "cpu",
-                 resume: str | Path | None = None, progress: bool = True, tensorboard: bool = True):
+                 resume: str | Path | None = None, progress: bool = True, tensorboard: bool = True,
+                 dist_ctx: DistributedContext | None = None):
         self.config = config
         self.out_dir = Path(out_dir)
         self.device = torch.device(device)
         self.progress = progress
-        self.is_main = True
+        self.dist = dist_ctx or DistributedContext()
+        self.is_main = self.dist.is_main
         tc = config.train
         if self.device.type == "cpu":
             torch.set_num_threads(tc.cpu_threads)
@@ -131,6 +134,14 @@ class Trainer:
         self.objects, self.model_source = build_objects(config)
         self.objects = self.objects.to(self.device)
         self.model = SDT6D(config.model).to(self.device)
+        # what the step calls: the model itself, or its DDP wrapper (gradient all-reduce only; the
+        # pose head is unused during the RoI warm-up)
+        self.net = self.model
+        if self.dist.enabled:
+            from torch.nn.parallel import DistributedDataParallel
+
+            self.net = DistributedDataParallel(self.model, device_ids=[self.device.index] if self.device.type == "cuda"
+                                               else None, find_unused_parameters=True)
         self.criterion = SDT6DCriterion(config.model, config.targets, self.objects)
         library = self.model_source if config.data.source == "synthetic" else None
         self.train_set, self.val_set = build_datasets(config, self.objects, str(self.device), library)
@@ -193,11 +204,13 @@ class Trainer:
         return torch.Generator().manual_seed(self.config.train.seed * 1_000_003 + epoch)
 
     def epoch_order(self, epoch: int) -> list[int]:
+        """This process's scenes of the epoch, in order: the seeded order of all ranks' scenes,
+        every world_size-th from this rank's offset (one rank: all of it)."""
         g = self.epoch_generator(epoch)
         n = len(self.train_set)
-        need = self.steps_per_epoch * self.config.train.batch_size
+        need = self.steps_per_epoch * self.config.train.batch_size * self.dist.world_size
         reps = -(-need // n)
-        return torch.cat([torch.randperm(n, generator=g) for _ in range(reps)])[:need].tolist()
+        return shard(torch.cat([torch.randperm(n, generator=g) for _ in range(reps)])[:need].tolist(), self.dist)
 
     def stage(self, epoch: int) -> str:
         return "roi" if epoch < self.config.train.roi_warmup_epochs else "all"
@@ -212,7 +225,7 @@ class Trainer:
         force = (instance >= 0) if epoch < tc.roi_warmup_epochs + tc.force_gt_epochs else None
         gen = torch.Generator(device="cpu").manual_seed(tc.seed * 7_919 + self.global_step)
         with torch.autocast(self.device.type, dtype=self.autocast_dtype, enabled=self.use_autocast):
-            out = self.model(batch.x, force_keep=force, stages=stage)
+            out = self.net(batch.x, force_keep=force, stages=stage)
         terms, stats = self.criterion(batch.x, out, batch.gt, instance, gen)
         values = torch.stack([v.detach().float() for v in terms.values()]).tolist()  # one host read per step
         for name, value in zip(terms, values):
@@ -291,14 +304,17 @@ class Trainer:
                                  "scenes/s": f"{tc.batch_size / max(r.seconds, 1e-9):.2f}"}, refresh=False)
                 if tc.checkpoint_every and self.global_step % tc.checkpoint_every == 0:
                     self.save()
-                if (max_steps is not None and len(results) >= max_steps) or \
-                        (time_limit is not None and time.perf_counter() - began > time_limit):
+                over = time_limit is not None and time.perf_counter() - began > time_limit
+                if time_limit is not None and self.dist.enabled:  # every rank stops at rank 0's step
+                    over = broadcast_from_main(over, self.dist)
+                if (max_steps is not None and len(results) >= max_steps) or over:
                     stopped = True
                     break
             if stopped and self.step_in_epoch < self.steps_per_epoch:
                 break
             self._end_epoch()
         bar.close()
+        self.sync_buffers()
         self.save()
         return results
 
@@ -339,8 +355,25 @@ class Trainer:
         self.save()
         self._plot()
 
+    def sync_buffers(self) -> None:
+        """Rank 0's buffers (BatchNorm statistics) to every rank. DDP sends them at the start of
+        each forward, so after a step each rank holds its own batch's update; validation and the
+        end of a run must see one model."""
+        if self.dist.enabled:
+            import torch.distributed as dist
+
+            for b in self.model.buffers():
+                dist.broadcast(b, src=0)
+
     def validate(self) -> dict:
+        """Validation figures, the same on every rank: each rank detects on its shard of the
+        validation scenes, rank 0 scores them all and broadcasts the result."""
         from .predict import Predictor
 
+        self.sync_buffers()
         predictor = Predictor(self.model, self.objects, self.config, self.device, batcher=self.batcher)
-        return predictor.evaluate_scenes(self.val_set, self.model_source, progress=self.progress and self.is_main)
+        indices = shard(list(range(len(self.val_set))), self.dist)
+        part = predictor.collect(self.val_set, indices, progress=self.progress and self.is_main)
+        parts = gather_to_main(part, self.dist)
+        metrics = predictor.score(parts, self.model_source) if self.is_main else None
+        return broadcast_from_main(metrics, self.dist)

@@ -54,33 +54,43 @@ class Predictor:
         self.model.train(was_training)
         return per_scene, time.perf_counter() - start, (batch, out)
 
-    def evaluate_scenes(self, dataset, model_source, progress: bool = True) -> dict:
-        """BOP24 AP (AP, AP25, AP25mm, per object) and RoI recall over every scene of `dataset`."""
+    def collect(self, dataset, indices=None, progress: bool = True) -> dict:
+        """Detections on the scenes `indices` of `dataset` (default all), with what scoring needs:
+        {samples, detections, times, roi_recalls, roi_drops} (picklable, so ranks can gather it)."""
         from tqdm import tqdm
 
-        from sdt6d_warp.metrics import bop_eval
-
-        samples, dets, times, recalls, drops = [], [], [], [], []
-        for i in tqdm(range(len(dataset)), desc="validate", unit="scene", disable=not progress, leave=False):
+        indices = range(len(dataset)) if indices is None else indices
+        out = {"samples": [], "detections": [], "times": [], "roi_recalls": [], "roi_drops": []}
+        for i in tqdm(indices, desc="validate", unit="scene", disable=not progress, leave=False):
             scene = dataset[i]
-            per_scene, seconds, (batch, out) = self.detect([scene])
+            per_scene, seconds, (batch, net_out) = self.detect([scene])
             instance = self.model_criterion_assign(batch)
             fg = instance >= 0
-            kept = out.roi.keep[out.roi.fine_to_coarse]
-            recalls.append(float((kept & fg).sum()) / max(int(fg.sum()), 1))
-            drops.append(float((~kept & ~fg).sum()) / max(int((~fg).sum()), 1))
-            samples.append(scene.sample)
-            dets.append(per_scene[0])
-            times.append(seconds)
+            kept = net_out.roi.keep[net_out.roi.fine_to_coarse]
+            out["roi_recalls"].append(float((kept & fg).sum()) / max(int(fg.sum()), 1))
+            out["roi_drops"].append(float((~kept & ~fg).sum()) / max(int((~fg).sum()), 1))
+            out["samples"].append(scene.sample)
+            out["detections"].append(per_scene[0])
+            out["times"].append(seconds)
+        return out
+
+    def score(self, parts: list[dict], model_source) -> dict:
+        """BOP24 AP (AP, AP25, AP25mm, per object; the ADD(-S) family for MV-YCB) of collected
+        detections (one or several `collect` results), with the mean RoI recall and drop."""
+        from sdt6d_warp.metrics import bop_eval
+
+        merged = {k: [v for p in parts for v in p[k]] for k in parts[0]}
+        samples, dets, times = merged["samples"], merged["detections"], merged["times"]
+        mean = lambda xs: float(np.mean(xs)) if xs else float("nan")  # noqa: E731
+        extra = {"roi_recall": mean(merged["roi_recalls"]), "roi_drop": mean(merged["roi_drops"]),
+                 "seconds_per_scene": mean(times)}
         if self.config.data.source == "mvycb":  # the ADD(-S) family (paper Table 3), not BOP AP
             from .mvycb import add_family_of_detections
 
             scores = add_family_of_detections(samples, dets, model_source)
-            scores = {**{k: v for k, v in scores["ALL"].items()}, "per_class": scores["per_class"],
-                      "roi_recall": float(np.mean(recalls)), "roi_drop": float(np.mean(drops)),
-                      "seconds_per_scene": float(np.mean(times))}
-            scores["AP"] = scores["ADD-S_AUC"] / 100.0  # the figure best_metric and the curve follow
-            return scores
+            result = {**scores["ALL"], "per_class": scores["per_class"], **extra}
+            result["AP"] = result["ADD-S_AUC"] / 100.0  # the figure best_metric and the curve follow
+            return result
         estimates = detections_to_estimates(samples, dets, times)
         gt = dict(image_gt_of_sample(s) for s in samples)
         if hasattr(model_source, "parts"):
@@ -88,10 +98,12 @@ class Predictor:
         else:
             models = bop_eval.eval_models(model_source, self.objects.obj_ids)
         scores = evaluate_bop24(estimates, gt, models, exclude_obj_ids=self.config.data.exclude_obj_ids)
-        scores["roi_recall"] = float(np.mean(recalls)) if recalls else float("nan")
-        scores["roi_drop"] = float(np.mean(drops)) if drops else float("nan")
-        scores["seconds_per_scene"] = float(np.mean(times)) if times else float("nan")
+        scores.update(extra)
         return scores
+
+    def evaluate_scenes(self, dataset, model_source, progress: bool = True) -> dict:
+        """collect + score over every scene of `dataset` in this process."""
+        return self.score([self.collect(dataset, progress=progress)], model_source)
 
     def model_criterion_assign(self, batch):
         from sdt6d_warp.model.targets import assign_voxels
