@@ -58,9 +58,9 @@ def main():
     ap.add_argument("--reps", type=int, default=5)
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--precisions", default="fp32,bf16")
-    ap.add_argument("--trained-roi", action="store_true",
-                    help="bias the RoI head so it keeps only coarse voxels near objects (what a trained head does)")
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     args = ap.parse_args()
+    torch.set_num_threads(args.threads)
     device = torch.device(args.device)
     torch.manual_seed(0)
     lib = PartLibrary()
@@ -77,6 +77,7 @@ def main():
     crit = SDT6DCriterion(cfg, TargetConfig(), objects)
     instance = crit.assign(x, gt)
     print(f"device: {device_name(str(device))}; torch {torch.__version__}")
+    print(f"untrained network: its RoI head keeps every coarse voxel (a trained one keeps fewer)")
     print(f"scene: {args.cameras} cameras {args.width}x{args.height}, {args.objects} parts, {args.representation} "
           f"at {args.voxel * 1e3:g} mm; params {sum(p.numel() for p in model.parameters()) / 1e6:.2f} M")
 
