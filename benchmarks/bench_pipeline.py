@@ -98,16 +98,12 @@ def load_models(args, device):
         models = {r: (SDT6D(ModelConfig(representation=r, voxel_size=args.voxel, num_classes=len(lib))), DecodeConfig())
                   for r in args.representations.split(",")}
         return {r: (m.to(device).eval(), d) for r, (m, d) in models.items()}, lib, ObjectSet.from_part_library(lib)
-    from sdt6d_warp.train.checkpoint import load_checkpoint, model_state_float32
-    from sdt6d_warp.train.config import config_from_mapping
+    from sdt6d_warp.train.checkpoint import load_model
 
-    state = load_checkpoint(args.checkpoint, map_location=device)
-    config = config_from_mapping(state["config"], f"{args.checkpoint}: config")
+    model, config, _step = load_model(args.checkpoint, device)
     if config.data.source != "synthetic":
         raise SystemExit(f"{args.checkpoint}: trained on {config.data.source!r} data; the benchmark generates its "
                          "scenes from the parts of a synthetic config")
-    model = SDT6D(config.model).to(device)
-    model.load_state_dict(model_state_float32(state["model"]))
     args.voxel = config.model.voxel_size
     lib = PartLibrary(config.data.parts)
     objects = ObjectSet.from_part_library(lib, config.targets.model_points, config.targets.rot_points)

@@ -16,9 +16,7 @@ import torch
 from sdt6d_warp.metrics.bop_ap import evaluate_bop24
 from sdt6d_warp.metrics.sample_eval import detections_to_estimates, eval_models_of_parts, image_gt_of_sample
 from sdt6d_warp.model.decode import decode
-from sdt6d_warp.model.sdt6d import SDT6D
-from sdt6d_warp.train.checkpoint import load_checkpoint, model_state_float32
-from sdt6d_warp.train.config import config_from_mapping
+from sdt6d_warp.train.checkpoint import load_model
 from sdt6d_warp.train.data import Batcher, SyntheticScenes
 from sdt6d_warp.train.loop import build_objects
 
@@ -31,15 +29,11 @@ def main():
     ap.add_argument("--device", default="cpu")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    state = load_checkpoint(args.checkpoint)
-    config = config_from_mapping(state["config"], args.checkpoint)
+    model, config, step = load_model(args.checkpoint, args.device)
     if args.seed in (config.data.train_seed, config.data.val_seed):
         raise SystemExit(f"--seed {args.seed} is a training or validation seed of this checkpoint")
     objects, library = build_objects(config)
     objects = objects.to(args.device)
-    model = SDT6D(config.model).to(args.device)
-    model.load_state_dict(model_state_float32(state["model"]))
-    model.eval()
     scenes = SyntheticScenes(config.data, args.seed, args.scenes, "cpu", library)
     batcher = Batcher(config.model, config.data, args.device)
     cached = []
@@ -53,7 +47,7 @@ def main():
     base = config.decode
     grid = {"dbscan_eps_rel": [0.05, 0.1, 0.2], "dbscan_min_samples": [3, 5, 10], "vote_tau": [0.3, 0.5, 0.7],
             "top_fraction": [0.25, 0.5, 1.0], "icp_iterations": [0, base.icp_iterations]}
-    print(f"checkpoint {args.checkpoint} (step {state.get('global_step')}), {args.scenes} scenes of seed {args.seed}; "
+    print(f"checkpoint {args.checkpoint} (step {step}), {args.scenes} scenes of seed {args.seed}; "
           f"one setting changed at a time from the defaults {dataclasses.asdict(base)}")
     print(f"{'setting':>20} {'value':>7} {'AP':>6} {'AP25':>6} {'AP25mm':>7} {'detections':>11}")
     for name, values in grid.items():

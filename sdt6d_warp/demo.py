@@ -57,6 +57,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="camera image size instead of the checkpoint config's")
     parser.add_argument("--fallback-config", default="cpu-small.yaml",
                         help="config the stand-in trains when no checkpoint is there (default cpu-small.yaml)")
+    parser.add_argument("--stand-in", action="store_true",
+                        help="train a stand-in (--fallback-config) even where a checkpoint ships, to see training run")
     parser.add_argument("--train-seconds", type=float, default=180.0,
                         help="time limit of the stand-in's training (default 180)")
     parser.add_argument("--cpu-threads", type=int, default=1,
@@ -71,18 +73,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def load_model(path: Path, device):
     """(SDT6D in eval mode on `device`, ExperimentConfig, global step) of a checkpoint: a
     weights-only export (export_model, float16 weights) or a full training checkpoint."""
-    from .model.sdt6d import SDT6D
-    from .train.checkpoint import load_checkpoint, model_state_float32
-    from .train.config import config_from_mapping
+    from .train.checkpoint import CheckpointError
+    from .train.checkpoint import load_model as load
 
-    state = load_checkpoint(path, map_location=device)
-    missing = [k for k in ("model", "config") if k not in state]
-    if missing:
-        raise DemoError(f"checkpoint {path}: no {' or '.join(missing)} entry (not an sdt6d checkpoint)")
-    config = config_from_mapping(state["config"], f"{path}: config")
-    model = SDT6D(config.model).to(device)
-    model.load_state_dict(model_state_float32(state["model"]))
-    return model.eval(), config, int(state.get("global_step", 0))
+    try:
+        return load(path, device)
+    except CheckpointError as exc:
+        raise DemoError(str(exc)) from None
 
 
 def train_stand_in(config_name: str, seconds: float, device, out: Path, progress: bool):
@@ -110,13 +107,16 @@ def train_stand_in(config_name: str, seconds: float, device, out: Path, progress
 
 def _model(args, device, out: Path, progress: bool):
     """(model, config, a line naming where it came from)."""
-    path = args.checkpoint if args.checkpoint is not None else (PRETRAINED if PRETRAINED.is_file() else None)
+    shipped = PRETRAINED if PRETRAINED.is_file() and not args.stand_in else None
+    path = args.checkpoint if args.checkpoint is not None else shipped
     if path is not None:
         if not path.is_file():
             raise DemoError(f"--checkpoint {path}: no such file")
         model, config, step = load_model(path, device)
         return model, config, f"checkpoint {path.name} (step {step})"
-    print(f"NOTE: no pretrained checkpoint ships with this install ({PRETRAINED} is missing),\n"
+    why = ("--stand-in was given" if args.stand_in
+           else f"no pretrained checkpoint ships with this install ({PRETRAINED} is missing)")
+    print(f"NOTE: {why},\n"
           f"      so the demo trains a stand-in now: {args.fallback_config} for at most {args.train_seconds:g} s on "
           f"{device}.\n      Its figures are those of minutes of training, below what a trained model reaches.",
           flush=True)

@@ -15,15 +15,30 @@ SMALL = ["--scenes", "2", "--image-size", "128", "104", "--fallback-config", "ti
 
 @pytest.fixture(scope="module")
 def demo_run(tmp_path_factory):
-    """One fallback run on the CPU (tiny.yaml trained a few seconds), shared by the checks."""
-    out = tmp_path_factory.mktemp("demo") / "out"
+    """One fallback run on the CPU (tiny.yaml trained a few seconds, as an install without the
+    shipped checkpoint does), shared by the checks."""
     import io
     from contextlib import redirect_stdout
 
+    out = tmp_path_factory.mktemp("demo") / "out"
     buf = io.StringIO()
     with redirect_stdout(buf):
-        rc = main(["demo", "--out", str(out), "--device", "cpu", "--train-seconds", "4", *SMALL])
+        rc = main(["demo", "--out", str(out), "--device", "cpu", "--stand-in", "--train-seconds", "4", *SMALL])
     return rc, out, buf.getvalue()
+
+
+def test_demo_with_the_shipped_checkpoint_detects_objects(tmp_path, capsys):
+    # the package's own checkpoint (cpu-small.yaml, trained on a CPU): real detections on held-out
+    # scenes of its rig, not a stand-in
+    from importlib.resources import files
+
+    assert files("sdt6d_warp").joinpath("pretrained", "demo.pt").is_file()
+    out = tmp_path / "out"
+    assert main(["demo", "--out", str(out), "--device", "cpu", "--scenes", "3", "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "STAND-IN" not in printed and "demo.pt" in printed
+    scores = json.loads((out / "scores.json").read_text())
+    assert scores["AP"] > 0.3, scores["AP"]
 
 
 def test_demo_writes_every_output(demo_run):

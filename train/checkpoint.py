@@ -129,3 +129,18 @@ def export_model(checkpoint: dict, path: str | Path, half: bool = True, extra: d
 def model_state_float32(state: dict) -> dict:
     """An exported (possibly float16) model state as float32 tensors for load_state_dict."""
     return {k: (v.float() if v.is_floating_point() else v) for k, v in state.items()}
+
+
+def load_model(path: str | Path, device: Any = "cpu"):
+    """(SDT6D in eval mode on `device`, ExperimentConfig, global step) of a checkpoint: a training
+    checkpoint or a weights-only export (export_model, float16 weights)."""
+    from sdt6d_warp.model.sdt6d import SDT6D
+
+    state = load_checkpoint(path)
+    missing = [k for k in ("model", "config") if k not in state]
+    if missing:
+        raise CheckpointError(f"checkpoint {path}: no {' or '.join(missing)} entry (not an sdt6d checkpoint)")
+    config = config_from_mapping(state["config"], f"{path}: config")
+    model = SDT6D(config.model)
+    model.load_state_dict(model_state_float32(state["model"]))
+    return model.to(device).eval(), config, int(state.get("global_step", 0))

@@ -115,10 +115,7 @@ def run_predict(args) -> int:
 
     from sdt6d_warp.data.bop import BopFormatError
     from sdt6d_warp.model.config import ConfigError
-    from sdt6d_warp.model.sdt6d import SDT6D
-
-    from .checkpoint import load_checkpoint
-    from .config import config_from_mapping
+    from .checkpoint import load_model
     from .data import BopScenes
     from .predict import Predictor
 
@@ -126,11 +123,8 @@ def run_predict(args) -> int:
         device = check_device(args.device)
         if not Path(args.dataset).is_dir():
             raise UsageError(f"--dataset {args.dataset}: no such folder")
-        state = load_checkpoint(args.checkpoint, map_location=device)
-        config = config_from_mapping(state["config"], f"{args.checkpoint}: config")
+        model, config, _step = load_model(args.checkpoint, device)
         objects = _objects_for(config, args.dataset, args.split)
-        model = SDT6D(config.model).to(device)
-        model.load_state_dict(state["model"])
         config.data.root = args.dataset
         scenes = BopScenes(config.data, args.split, objects)
     except (UsageError, ConfigError, FileNotFoundError, ValueError, BopFormatError) as exc:

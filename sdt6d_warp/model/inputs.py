@@ -67,11 +67,13 @@ class SceneFuser:
         views = self._depths(depths)
         Ks = np.asarray(Ks, dtype=np.float64)
         T_w2c = np.asarray(T_w2c, dtype=np.float64)
+        if self.representation == "pc":
+            points = fuse_point_cloud(views, Ks, T_w2c, depth_scale=1.0, depth_max=self.depth_max).float()
+            # the ICP cloud is the same points averaged per voxel (one back-projection, not two)
+            cells, _, _ = voxelize(points, points, self.voxel_size, reduce="mean")
+            return FusedScene(points, None, cells.features.float().contiguous())
         icp_points = fuse_point_cloud(views, Ks, T_w2c, depth_scale=1.0, depth_max=self.depth_max,
                                       voxel_size=self.voxel_size)
-        if self.representation == "pc":
-            points = fuse_point_cloud(views, Ks, T_w2c, depth_scale=1.0, depth_max=self.depth_max)
-            return FusedScene(points.float(), None, icp_points.float())
         volume = self._tsdf()
         volume.integrate_views(views, Ks, T_w2c, depth_scale=1.0, depth_max=self.depth_max)
         p_sdf = volume.to_points_sdf()
