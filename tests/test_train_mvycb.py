@@ -55,3 +55,30 @@ def test_scenes_models_and_add_family(tmp_path):
             "scores": np.array([1.0, 0.5]), "poses": np.concatenate([scene.sample.poses_m2w[:1], wrong])}
     scores = add_family_of_detections([scene.sample], [dets], models)
     assert scores["ALL"]["ADD-S_<2cm"] == pytest.approx(100.0 / len(want))
+
+
+def test_eval_command_scores_an_mvycb_csv(tmp_path, capsys):
+    import json
+
+    from sdt6d_warp.cli import main
+    from sdt6d_warp.data.mvycb import MvYcbDataset
+    from sdt6d_warp.metrics.results_io import PoseEstimate, write_bop_results
+
+    root = tmp_path / "symmovcam"
+    root.mkdir()
+    write_symmovcam(root)
+    write_models(tmp_path / "models", np.random.default_rng(1))
+    sample = MvYcbDataset(root, split="val", frames=[50, 51])[0]
+    T = sample.T_w2c[sample.reference_view] @ sample.poses_m2w
+    # the first object exactly, the second 10 cm off (beyond its 6 cm cloud): ADD-S < 2 cm for one of the two
+    est = []
+    for g, obj_id in enumerate(sample.obj_ids):
+        t = T[g, :3, 3] + (0 if g == 0 else np.array([0.1, 0, 0]))
+        est.append(PoseEstimate(sample.scene_id, sample.image_ids[0], int(obj_id), 0.9, T[g, :3, :3], t, 0.1))
+    write_bop_results(tmp_path / "res.csv", est)
+    rc = main(["eval", "--dataset", str(root), "--results", str(tmp_path / "res.csv"), "--models-dir",
+               str(tmp_path / "models"), "--split", "val", "--frames", "50", "51"])
+    assert rc == 0
+    assert "ADD-S AUC" in capsys.readouterr().out
+    scores = json.loads((tmp_path / "res_scores.json").read_text())
+    assert scores["ALL"]["ADD-S_<2cm"] == pytest.approx(50.0) and scores["num_scenes"] == 1

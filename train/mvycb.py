@@ -12,39 +12,18 @@ and the ADD-S AUC, ADD(-S) AUC and < 2 cm accuracies come from metrics.adds.
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 from torch.utils.data import Dataset
 
-from sdt6d_warp.data.mvycb import MvYcbDataset, MvYcbFormatError
+from sdt6d_warp.data.mvycb import MvYcbDataset, load_ycb_models
 from sdt6d_warp.metrics.adds import evaluate_add_family
+from sdt6d_warp.metrics.mvycb_eval import match_best_per_gt
 from sdt6d_warp.model.objects import ObjectSet
 
 from .config import DataConfig
 
 
-def class_folders(root: str | Path) -> dict:
-    """{obj_id: folder name ('002_master_chef_can')} from classes_with_numbers.txt."""
-    path = Path(root) / "dataset_config" / "classes_with_numbers.txt"
-    if not path.is_file():
-        raise MvYcbFormatError(f"{path}: file not found")
-    lines = [line.strip() for line in path.read_text().splitlines()]
-    return {n + 1: line for n, line in enumerate(lines) if line}
-
-
-def load_models(root: str | Path, models_dir: str | Path) -> dict:
-    """{obj_id: (P, 3) float64 model points in metres} from YCB-Video's points.xyz files."""
-    out = {}
-    for obj_id, name in class_folders(root).items():
-        path = Path(models_dir) / name / "points.xyz"
-        if not path.is_file():
-            raise MvYcbFormatError(f"{path}: model points not found (YCB-Video layout: MODELS/{name}/points.xyz)")
-        pts = np.loadtxt(path, dtype=np.float64, ndmin=2)
-        if pts.shape[1] < 3 or not len(pts):
-            raise MvYcbFormatError(f"{path}: expected lines of x y z")
-        out[obj_id] = pts[:, :3]
-    return out
+load_models = load_ycb_models  # {obj_id: points} of the YCB-Video models
 
 
 def objects_from_models(models: dict, obj_ids=None, surface_count: int = 2048, rot_count: int = 256) -> ObjectSet:
@@ -80,17 +59,7 @@ class MvYcbScenes(Dataset):
 def add_family_of_detections(samples, detections, models: dict) -> dict:
     """ADD(-S) scores (metrics.adds) of per-scene detections {obj_ids, scores, poses model->world}
     against the samples' GT, in each sample's reference camera."""
-    pairs = []
-    for sample, det in zip(samples, detections):
-        T = np.asarray(sample.T_w2c[sample.reference_view], np.float64)
-        gt = T @ sample.poses_m2w
-        est = T @ np.asarray(det["poses"], np.float64).reshape(-1, 4, 4)
-        ids, scores = np.asarray(det["obj_ids"]).reshape(-1), np.asarray(det["scores"]).reshape(-1)
-        for g, obj_id in enumerate(sample.obj_ids):
-            mine = np.flatnonzero(ids == obj_id)
-            if len(mine):
-                k = mine[np.argmax(scores[mine])]
-                pairs.append((int(obj_id), gt[g, :3, :3], gt[g, :3, 3], est[k, :3, :3], est[k, :3, 3]))
-            else:
-                pairs.append((int(obj_id), gt[g, :3, :3], gt[g, :3, 3], None, None))
+    from sdt6d_warp.metrics.sample_eval import detections_to_estimates
+
+    pairs = match_best_per_gt(samples, detections_to_estimates(samples, detections))
     return evaluate_add_family(pairs, models)

@@ -209,3 +209,27 @@ class MvYcbDataset:
             scene_id=seq_id, group_id=index, depths=depths, Ks=np.repeat(K[None], C, 0), T_w2c=np.array(Ts),
             sensors=[""] * C, image_ids=list(self.frames), poses_m2w=poses, obj_ids=obj_ids, visib_fract=visib,
             reference_view=ref, instance_masks=masks, meta={"source": str(self.root), "sequence": seq})
+
+
+def ycb_class_folders(root) -> dict:
+    """{obj_id: folder name ('002_master_chef_can')} from dataset_config/classes_with_numbers.txt
+    (obj_id = 1-based line number, as MvYcbDataset numbers classes)."""
+    path = Path(root) / "dataset_config" / "classes_with_numbers.txt"
+    if not path.is_file():
+        raise MvYcbFormatError(f"{path}: file not found")
+    lines = [line.strip() for line in path.read_text().splitlines()]
+    return {n + 1: line for n, line in enumerate(lines) if line}
+
+
+def load_ycb_models(root, models_dir) -> dict:
+    """{obj_id: (P, 3) float64 model points in metres} from YCB-Video's MODELS/<NNN_name>/points.xyz."""
+    out = {}
+    for obj_id, name in ycb_class_folders(root).items():
+        path = Path(models_dir) / name / "points.xyz"
+        if not path.is_file():
+            raise MvYcbFormatError(f"{path}: model points not found (YCB-Video layout: MODELS/{name}/points.xyz)")
+        pts = np.loadtxt(path, dtype=np.float64, ndmin=2)
+        if pts.shape[1] < 3 or not len(pts):
+            raise MvYcbFormatError(f"{path}: expected lines of x y z")
+        out[obj_id] = pts[:, :3]
+    return out
