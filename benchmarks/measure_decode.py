@@ -46,7 +46,8 @@ def main():
     gt = dict(image_gt_of_sample(s) for s, _, _ in cached)
     base = config.decode
     grid = {"dbscan_eps_rel": [0.05, 0.1, 0.2], "dbscan_min_samples": [3, 5, 10], "vote_tau": [0.3, 0.5, 0.7],
-            "top_fraction": [0.25, 0.5, 1.0], "icp_iterations": [0, base.icp_iterations]}
+            "top_fraction": [0.25, 0.5, 1.0], "icp_iterations": [0, base.icp_iterations],
+            "icp_distance_rel": [0.05, 0.1, 0.2, 0.3], "icp_radius_rel": [0.5, 0.75, 1.0]}
     print(f"checkpoint {args.checkpoint} (step {step}), {args.scenes} scenes of seed {args.seed}; "
           f"one setting changed at a time from the defaults {dataclasses.asdict(base)}")
     print(f"{'setting':>20} {'value':>7} {'AP':>6} {'AP25':>6} {'AP25mm':>7} {'detections':>11}")

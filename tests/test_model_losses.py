@@ -121,3 +121,24 @@ def test_adaptive_topk_empty():
     assert adaptive_topk(torch.zeros(0), torch.zeros(0, dtype=torch.long), 1, 0.5, 3, 10).numel() == 0
     # nothing above tau and k_min 0: K = 0
     assert adaptive_topk(torch.full((5,), 0.1), torch.zeros(5, dtype=torch.long), 1, 0.5, 0, 10).numel() == 0
+
+
+def test_symmetric_rotation_loss_against_dense_reference():
+    from sdt6d_warp.model.losses import symmetric_rotation_loss
+
+    gen = torch.Generator().manual_seed(4)
+    V, P = 6, 50
+    pts = torch.randn(V, P, 3, generator=gen, dtype=torch.float64) * 0.02
+    R_true = random_rotations(V, gen)
+    syms = torch.stack([torch.eye(3, dtype=torch.float64), random_rotations(1, gen)[0],
+                        random_rotations(1, gen)[0]]).expand(V, 3, 3, 3)
+    r6 = torch.randn(V, 6, generator=gen, dtype=torch.float64, requires_grad=True)
+    got = symmetric_rotation_loss(rotation_from_6d(r6), R_true.float(), pts.float(), syms.float(), unit=0.01)
+    # dense: every point moved by the prediction and by each symmetric target, min over symmetries
+    a = torch.einsum("vij,vpj->vpi", rotation_from_6d(r6).double(), pts / 0.01)
+    b = torch.einsum("vij,vsjk,vpk->vspi", R_true, syms, pts / 0.01)
+    ref = (a[:, None] - b).square().sum(-1).mean(-1).min(1).values.mean()
+    assert got.item() == pytest.approx(ref.item(), rel=1e-5)
+    # zero at a symmetric equivalent that is not the target itself
+    R_eq = R_true @ syms[:, 1]
+    assert symmetric_rotation_loss(R_eq.float(), R_true.float(), pts.float(), syms.float(), 0.01).item() < 1e-8

@@ -264,6 +264,7 @@ class TargetConfig:
     offset_beta: float = 0.002
     rot_points: int = 256
     rot_max_voxels: int = 4096
+    rot_loss: str = "chamfer"  # "chamfer" (the paper's) or "symmetric" (nearest BOP symmetric equivalent)
     loss_weights: dict[str, float] = field(default_factory=_default_loss_weights)
 
     def __post_init__(self):
@@ -276,6 +277,7 @@ class TargetConfig:
         _choice("class_weighting", self.class_weighting, CLASS_WEIGHTINGS)
         _positive("offset_beta", self.offset_beta)
         _check(self.rot_points >= 4, f"rot_points must be >= 4, got {self.rot_points}")
+        _check(self.rot_loss in ("chamfer", "symmetric"), f"rot_loss must be 'chamfer' or 'symmetric', got {self.rot_loss!r}")
         _check(self.rot_max_voxels >= 1, f"rot_max_voxels must be >= 1, got {self.rot_max_voxels}")
         known = set(_default_loss_weights())
         _check(set(self.loss_weights) == known,

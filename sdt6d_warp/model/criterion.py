@@ -17,7 +17,7 @@ from ..sparse.tensor import SparseTensor
 from .config import ModelConfig, TargetConfig
 from .heads import adaptive_topk
 from .losses import (chamfer_rotation_loss, gaussian_focal_loss, offset_loss, rotation_subset, sigmoid_focal_loss,
-                     weighted_cross_entropy)
+                     symmetric_rotation_loss, weighted_cross_entropy)
 from .objects import ObjectSet
 from .sdt6d import SDT6DOutput
 from .targets import BatchGT, assign_voxels, class_targets, offset_targets, roi_heatmap
@@ -71,7 +71,12 @@ class SDT6DCriterion:
         inst = sel_inst[rows]
         R_true = gt.poses[inst, :3, :3].to(out.rotations.device)
         points = self.objects.rot_points.to(out.rotations.device)[gt.classes[inst]]
-        terms["rot"] = chamfer_rotation_loss(out.rotations[rows], R_true, points, self.model_config.offset_unit)
+        if cfg.rot_loss == "symmetric":
+            syms = self.objects.symmetries.to(out.rotations.device)[gt.classes[inst]]
+            terms["rot"] = symmetric_rotation_loss(out.rotations[rows], R_true, points, syms,
+                                                   self.model_config.offset_unit)
+        else:
+            terms["rot"] = chamfer_rotation_loss(out.rotations[rows], R_true, points, self.model_config.offset_unit)
 
         # top-K recall of the GT object voxels of I, without the forced ones: what inference would keep
         c = self.model_config

@@ -7,8 +7,11 @@ once (eps relative to the smallest object diameter; scenes never share a cluster
   confidence  of a voxel: p_obj x p_class(cluster's class)
   members     the top_fraction most confident voxels (at least top_min)
   translation the mean of the members' votes (the object's bounding-box centre in the world)
-  rotation    the chordal L2 mean of the members' rotations: the SVD projection of their sum onto
-              SO(3) (Hartley et al., "Rotation averaging", 2013)
+  rotation    the chordal L2 mean of the members' rotations (the SVD projection of their sum onto
+              SO(3); Hartley et al., "Rotation averaging", 2013), after each member's rotation is
+              replaced by its symmetric equivalent R S nearest to the most confident member's:
+              voxels of a symmetric part may settle on different equivalents (the Chamfer loss
+              cannot tell them apart), and averaging a nut's 0 and 60 degree answers gives 30
   score       the members' mean confidence x (1 - exp(-cluster size / score_size_scale)), in [0, 1]
 The model->world pose then places the model's bounding-box centre on the translation. Every step
 is a sort or a scatter over all votes of the batch; no Python loop runs over voxels or clusters.
@@ -74,6 +77,21 @@ def _ranks_within(groups: torch.Tensor, score: torch.Tensor, num_groups: int) ->
     return rank
 
 
+def align_to_reference(R: torch.Tensor, group: torch.Tensor, conf: torch.Tensor, num_groups: int,
+                       symmetries: torch.Tensor) -> torch.Tensor:
+    """Each rotation R_i (M, 3, 3) replaced by R_i S (S among its symmetries (M, S, 3, 3)) nearest,
+    in the Frobenius norm, to the most confident rotation of its group."""
+    if symmetries.shape[1] == 1:
+        return R
+    rank = _ranks_within(group, conf, num_groups)
+    ref_row = torch.zeros(num_groups, dtype=torch.long, device=R.device)
+    ref_row[group[rank == 0]] = torch.nonzero(rank == 0).squeeze(1)
+    ref = R[ref_row[group]]
+    candidates = torch.einsum("mij,msjk->msik", R.float(), symmetries.float())
+    best = (candidates - ref[:, None].float()).square().sum((2, 3)).argmin(1)
+    return candidates[torch.arange(len(R), device=R.device), best]
+
+
 def _empty(device) -> Detections:
     z = torch.zeros(0, dtype=torch.long, device=device)
     p = torch.zeros((0, 4, 4), dtype=torch.float32, device=device)
@@ -114,8 +132,10 @@ def aggregate_votes(x: SparseTensor, out: SDT6DOutput, objects: ObjectSet, confi
     centre = torch.zeros((n_clusters, 3), dtype=torch.float64, device=device)
     centre.index_add_(0, cc, votes[member][chosen].double())
     centre = (centre / n_chosen[:, None]).float()
+    R_chosen = align_to_reference(out.rotations[voter[member]][chosen], cc, conf[chosen], n_clusters,
+                                  objects.symmetries.to(device)[cls_of_cluster[cc]])
     rot_sum = torch.zeros((n_clusters, 3, 3), dtype=torch.float64, device=device)
-    rot_sum.index_add_(0, cc, out.rotations[voter[member]][chosen].double())
+    rot_sum.index_add_(0, cc, R_chosen.double())
     R = project_to_rotation(rot_sum)
     mean_conf = torch.zeros(n_clusters, device=device).index_add_(0, cc, conf[chosen]) / n_chosen
     score = mean_conf * (1 - torch.exp(-size.float() / config.score_size_scale))

@@ -7,6 +7,10 @@
   centres (C, 3)                  the model's bounding-box centre in the model frame (BOP's
                                   models_info min + size / 2): the point translation votes aim at
   diameters (C,)                  model diameters (BOP models_info), metres
+  symmetries (C, S, 3, 3)         each model's symmetry rotations (BOP's set, continuous ones
+                                  sampled every SYMMETRY_STEP of the diameter; identity first,
+                                  padded with identities): decoding aligns the voxels' rotations
+                                  of one instance to one symmetric equivalent before averaging
 Built from the procedural part library, a BOP dataset's models/ (models_eval/ is only for
 scoring) or point clouds (YCB-Video's points.xyz). Sampling is seeded, so the same models give the same points.
 """
@@ -21,6 +25,22 @@ import torch
 from ..data.pile import surface_samples
 
 
+SYMMETRY_STEP = 0.05  # max_sym_disc_step of the decoding's symmetry set: 63 samples of a continuous symmetry
+
+
+def symmetry_rotations(infos: Sequence[dict | None]) -> torch.Tensor:
+    """(C, S, 3, 3) float32: the BOP symmetry rotations of each models_info entry (None: none)."""
+    from ..data.symmetry import symmetry_transformations
+
+    sets = [np.stack([t["R"] for t in symmetry_transformations(info, SYMMETRY_STEP)]) if info else np.eye(3)[None]
+            for info in infos]
+    width = max(len(r) for r in sets)
+    out = np.tile(np.eye(3), (len(sets), width, 1, 1))
+    for c, r in enumerate(sets):
+        out[c, :len(r)] = r
+    return torch.as_tensor(out, dtype=torch.float32)
+
+
 @dataclass
 class ObjectSet:
     obj_ids: list[int]
@@ -29,6 +49,11 @@ class ObjectSet:
     rot_points: torch.Tensor  # (C, P, 3) float32
     centres: torch.Tensor  # (C, 3) float32
     diameters: torch.Tensor  # (C,) float32
+    symmetries: torch.Tensor | None = None  # (C, S, 3, 3) float32; None: no symmetries
+
+    def __post_init__(self):
+        if self.symmetries is None:
+            self.symmetries = torch.eye(3).expand(len(self.obj_ids), 1, 3, 3).contiguous()
 
     @property
     def num_classes(self) -> int:
@@ -45,13 +70,15 @@ class ObjectSet:
 
     def to(self, device) -> "ObjectSet":
         return ObjectSet(self.obj_ids, *(t.to(device) for t in (self.surface_points, self.surface_batch,
-                                                                self.rot_points, self.centres, self.diameters)))
+                                                                self.rot_points, self.centres, self.diameters,
+                                                                self.symmetries)))
 
     @classmethod
     def from_meshes(cls, obj_ids: Sequence[int], meshes: Sequence[tuple], diameters: Sequence[float],
                     centres: Sequence[Sequence[float]], surface_count: int = 2048, rot_count: int = 256,
-                    seed: int = 0) -> "ObjectSet":
-        """meshes: (vertices (V, 3) metres, faces (F, 3)) per object, in obj_ids order."""
+                    seed: int = 0, infos: Sequence[dict | None] | None = None) -> "ObjectSet":
+        """meshes: (vertices (V, 3) metres, faces (F, 3)) per object, in obj_ids order; infos: the
+        models_info entries that carry their symmetries (None: no symmetries)."""
         if len(set(int(o) for o in obj_ids)) != len(obj_ids):
             raise ValueError(f"obj_ids must be distinct, got {list(obj_ids)}")
         if not (len(meshes) == len(diameters) == len(centres) == len(obj_ids)):
@@ -69,7 +96,8 @@ class ObjectSet:
                    torch.as_tensor(np.concatenate(batch)),
                    torch.as_tensor(np.stack(sparse), dtype=torch.float32),
                    torch.as_tensor(np.asarray(centres, np.float64), dtype=torch.float32),
-                   torch.as_tensor(np.asarray(diameters, np.float64), dtype=torch.float32))
+                   torch.as_tensor(np.asarray(diameters, np.float64), dtype=torch.float32),
+                   symmetry_rotations(infos if infos is not None else [None] * len(obj_ids)))
 
     @classmethod
     def from_point_clouds(cls, obj_ids: Sequence[int], clouds: Sequence[np.ndarray], surface_count: int = 2048,
@@ -101,7 +129,8 @@ class ObjectSet:
         parts = list(library.parts)
         centres = [0.5 * (p.vertices.min(0) + p.vertices.max(0)) for p in parts]
         return cls.from_meshes([p.obj_id for p in parts], [(p.vertices, p.faces) for p in parts],
-                               [p.diameter for p in parts], centres, surface_count, rot_count)
+                               [p.diameter for p in parts], centres, surface_count, rot_count,
+                               infos=[p.model_info() for p in parts])
 
     @classmethod
     def from_bop(cls, dataset, obj_ids: Sequence[int] | None = None, surface_count: int = 2048,
@@ -118,4 +147,5 @@ class ObjectSet:
         diameters = [mm_to_m(float(info[o]["diameter"])) for o in ids]
         centres = [mm_to_m(np.array([info[o]["min_" + a] + 0.5 * info[o]["size_" + a] for a in "xyz"], np.float64))
                    for o in ids]
-        return cls.from_meshes(ids, meshes, diameters, centres, surface_count, rot_count)
+        return cls.from_meshes(ids, meshes, diameters, centres, surface_count, rot_count,
+                               infos=[info[o] for o in ids])
