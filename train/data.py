@@ -72,26 +72,38 @@ class SyntheticScenes(Dataset):
         return TrainScene(sample, classes, f"synth-{self.seed}-{index}")
 
 
-class BopScenes(Dataset):
-    """The multi-view groups of one split of a BOP dataset."""
+class ReaderScenes(Dataset):
+    """TrainScenes over a dataset reader's samples (BOP, MV-YCB): ground truth of objects the model
+    does not know is left out (visibly: the sample's lists shrink), the rest gets class indices."""
 
-    def __init__(self, config: DataConfig, split: str, objects: ObjectSet):
-        from sdt6d_warp.data.bop import BopDataset
+    source = "reader"
 
-        self.dataset = BopDataset(config.root, split=split, sensors=config.sensors)
-        self.objects = objects
-        self.split = split
+    def __init__(self, dataset, split: str, objects: ObjectSet):
+        self.dataset, self.split, self.objects = dataset, split, objects
 
     def __len__(self) -> int:
         return len(self.dataset)
 
+    def key(self, sample: MultiViewSample) -> str:
+        return f"{self.source}-{self.split}-{sample.scene_id}-{sample.group_id}"
+
     def __getitem__(self, index: int) -> TrainScene:
         sample = self.dataset[index]
         known = np.isin(sample.obj_ids, self.objects.obj_ids)
-        if not known.all():  # objects the model does not know are left out of the GT, visibly
+        if not known.all():
             sample = _drop_gts(sample, known)
-        return TrainScene(sample, self.objects.class_of(sample.obj_ids),
-                          f"bop-{self.split}-{sample.scene_id}-{sample.group_id}")
+        return TrainScene(sample, self.objects.class_of(sample.obj_ids), self.key(sample))
+
+
+class BopScenes(ReaderScenes):
+    """The multi-view groups of one split of a BOP dataset."""
+
+    source = "bop"
+
+    def __init__(self, config: DataConfig, split: str, objects: ObjectSet):
+        from sdt6d_warp.data.bop import BopDataset
+
+        super().__init__(BopDataset(config.root, split=split, sensors=config.sensors), split, objects)
 
 
 def _drop_gts(sample: MultiViewSample, keep: np.ndarray) -> MultiViewSample:

@@ -12,15 +12,13 @@ and the ADD-S AUC, ADD(-S) AUC and < 2 cm accuracies come from metrics.adds.
 """
 from __future__ import annotations
 
-import numpy as np
-from torch.utils.data import Dataset
-
 from sdt6d_warp.data.mvycb import MvYcbDataset, load_ycb_models
 from sdt6d_warp.metrics.adds import evaluate_add_family
 from sdt6d_warp.metrics.mvycb_eval import match_best_per_gt
 from sdt6d_warp.model.objects import ObjectSet
 
 from .config import DataConfig
+from .data import ReaderScenes
 
 
 load_models = load_ycb_models  # {obj_id: points} of the YCB-Video models
@@ -34,26 +32,16 @@ def objects_from_models(models: dict, obj_ids=None, surface_count: int = 2048, r
     return ObjectSet.from_point_clouds(ids, [models[o] for o in ids], surface_count, rot_count)
 
 
-class MvYcbScenes(Dataset):
+class MvYcbScenes(ReaderScenes):
     """The sequences of one MV-YCB split as TrainScenes."""
 
+    source = "mvycb"
+
     def __init__(self, config: DataConfig, split: str, objects: ObjectSet):
-        self.dataset = MvYcbDataset(config.root, split=split, frames=config.frames)
-        self.objects = objects
-        self.split = split
+        super().__init__(MvYcbDataset(config.root, split=split, frames=config.frames), split, objects)
 
-    def __len__(self) -> int:
-        return len(self.dataset)
-
-    def __getitem__(self, index: int):
-        from .data import TrainScene, _drop_gts
-
-        sample = self.dataset[index]
-        known = np.isin(sample.obj_ids, self.objects.obj_ids)
-        if not known.all():
-            sample = _drop_gts(sample, known)
-        return TrainScene(sample, self.objects.class_of(sample.obj_ids),
-                          f"mvycb-{self.split}-{sample.scene_id}")
+    def key(self, sample) -> str:
+        return f"mvycb-{self.split}-{sample.scene_id}"
 
 
 def add_family_of_detections(samples, detections, models: dict) -> dict:
