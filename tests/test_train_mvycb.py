@@ -82,3 +82,29 @@ def test_eval_command_scores_an_mvycb_csv(tmp_path, capsys):
     assert "ADD-S AUC" in capsys.readouterr().out
     scores = json.loads((tmp_path / "res_scores.json").read_text())
     assert scores["ALL"]["ADD-S_<2cm"] == pytest.approx(50.0) and scores["num_scenes"] == 1
+
+
+def test_train_predict_eval_on_an_mvycb_folder(tmp_path):
+    # the whole path on MV-YCB: train a few steps, predict the CSV, score the ADD(-S) family
+    from sdt6d_warp.cli import main
+    from sdt6d_warp.metrics.results_io import read_bop_results
+
+    root = tmp_path / "symmovcam"
+    root.mkdir()
+    write_symmovcam(root)
+    models = tmp_path / "models"
+    write_models(models, np.random.default_rng(2))
+    sets = [f"data.root={root}", f"data.models_dir={models}", "data.source=mvycb", "data.frames=[50, 51]",
+            "data.train_split=val", "data.val_split=val", "data.val_scenes=1", "model.num_classes=3",
+            "data.parts=null", "train.epochs=2", "train.steps_per_epoch=2", "decode.vote_tau=0.0"]
+    argv = ["train", "--config", "tiny.yaml", "--out", str(tmp_path / "run"), "--no-progress"]
+    for item in sets:
+        argv += ["--set", item]
+    assert main(argv) == 0
+    csv = tmp_path / "res.csv"
+    assert main(["predict", "--checkpoint", str(tmp_path / "run" / "last.pt"), "--dataset", str(root),
+                 "--split", "val", "--out", str(csv), "--no-progress"]) == 0
+    for e in read_bop_results(csv):
+        assert e.obj_id in (1, 2, 3) and e.time >= 0
+    assert main(["eval", "--dataset", str(root), "--results", str(csv), "--models-dir", str(models),
+                 "--split", "val", "--frames", "50", "51"]) == 0

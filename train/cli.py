@@ -2,7 +2,7 @@
 
   sdt6d train --config FILE [--out DIR] [--resume CKPT] [--device cuda:0] [--set key=value ...]
               [--max-steps N] [--time-limit SECONDS]
-  sdt6d predict --checkpoint CKPT --dataset DIR [--split test] [--out results.csv] [--device]
+  sdt6d predict --checkpoint CKPT --dataset DIR [--split test] [--out results.csv] [--device] [--models-dir]
 
 Errors a user makes (a missing file, an unknown config key, a checkpoint of another config or one
 that cannot be read, CUDA asked for where there is none) print one line and exit with status 2,
@@ -103,7 +103,8 @@ def run_train(args) -> int:
 
 def add_predict_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint", required=True)
-    p.add_argument("--dataset", required=True, help="BOP dataset folder")
+    p.add_argument("--dataset", required=True, help="BOP dataset folder (or an MV-YCB SymMovCam folder)")
+    p.add_argument("--models-dir", default=None, help="MV-YCB only: YCB-Video models (default: the config's)")
     p.add_argument("--split", default="test")
     p.add_argument("--out", default="results.csv", help="BOP results CSV to write")
     p.add_argument("--device", default="cpu")
@@ -115,6 +116,8 @@ def run_predict(args) -> int:
 
     from sdt6d_warp.data.bop import BopFormatError
     from sdt6d_warp.model.config import ConfigError
+    from sdt6d_warp.metrics.mvycb_eval import is_mvycb_root
+
     from .checkpoint import load_model
     from .data import BopScenes
     from .predict import Predictor
@@ -124,9 +127,21 @@ def run_predict(args) -> int:
         if not Path(args.dataset).is_dir():
             raise UsageError(f"--dataset {args.dataset}: no such folder")
         model, config, _step = load_model(args.checkpoint, device)
-        objects = _objects_for(config, args.dataset, args.split)
         config.data.root = args.dataset
-        scenes = BopScenes(config.data, args.split, objects)
+        if is_mvycb_root(args.dataset):  # MV-YCB SymMovCam: sequences of the checkpoint's frames
+            from .mvycb import MvYcbScenes, load_models, objects_from_models
+
+            if args.models_dir is not None:
+                config.data.models_dir = args.models_dir
+            if config.data.models_dir is None:
+                raise UsageError(f"--dataset {args.dataset} is an MV-YCB folder: --models-dir (YCB-Video models) is needed")
+            t = config.targets
+            objects = objects_from_models(load_models(args.dataset, config.data.models_dir), config.data.obj_ids,
+                                          t.model_points, t.rot_points)
+            scenes = MvYcbScenes(config.data, "val" if args.split == "test" else args.split, objects)
+        else:
+            objects = _objects_for(config, args.dataset, args.split)
+            scenes = BopScenes(config.data, args.split, objects)
     except (UsageError, ConfigError, FileNotFoundError, ValueError, BopFormatError) as exc:
         print(f"sdt6d predict: {exc}", file=sys.stderr)
         return 2

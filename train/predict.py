@@ -64,7 +64,7 @@ class Predictor:
         for i in tqdm(indices, desc="validate", unit="scene", disable=not progress, leave=False):
             scene = dataset[i]
             per_scene, seconds, (batch, net_out) = self.detect([scene])
-            instance = self.model_criterion_assign(batch)
+            instance = self._assign_instances(batch)
             fg = instance >= 0
             kept = net_out.roi.keep[net_out.roi.fine_to_coarse]
             out["roi_recalls"].append(float((kept & fg).sum()) / max(int(fg.sum()), 1))
@@ -105,7 +105,7 @@ class Predictor:
         """collect + score over every scene of `dataset` in this process."""
         return self.score([self.collect(dataset, progress=progress)], model_source)
 
-    def model_criterion_assign(self, batch):
+    def _assign_instances(self, batch):
         from sdt6d_warp.model.targets import assign_voxels
 
         return assign_voxels(batch.x, batch.gt, self.objects,
