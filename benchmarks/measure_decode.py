@@ -27,6 +27,7 @@ def main():
     ap.add_argument("--scenes", type=int, default=20)
     ap.add_argument("--seed", type=int, default=3000, help="scene seed (never a training or validation seed)")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--defaults-only", action="store_true", help="score the checkpoint's decoding settings alone")
     args = ap.parse_args()
     torch.set_num_threads(1)
     model, config, step = load_model(args.checkpoint, args.device)
@@ -48,6 +49,8 @@ def main():
     grid = {"dbscan_eps_rel": [0.05, 0.1, 0.2], "dbscan_min_samples": [3, 5, 10], "vote_tau": [0.3, 0.5, 0.7],
             "top_fraction": [0.25, 0.5, 1.0], "icp_iterations": [0, base.icp_iterations],
             "icp_distance_rel": [0.05, 0.1, 0.2, 0.3], "icp_radius_rel": [0.5, 0.75, 1.0]}
+    if args.defaults_only:
+        grid = {"vote_tau": [base.vote_tau]}
     print(f"checkpoint {args.checkpoint} (step {step}), {args.scenes} scenes of seed {args.seed}; "
           f"one setting changed at a time from the defaults {dataclasses.asdict(base)}")
     print(f"{'setting':>20} {'value':>7} {'AP':>6} {'AP25':>6} {'AP25mm':>7} {'detections':>11}")

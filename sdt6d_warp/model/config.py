@@ -264,7 +264,11 @@ class TargetConfig:
     offset_beta: float = 0.002
     rot_points: int = 256
     rot_max_voxels: int = 4096
-    rot_loss: str = "chamfer"  # "chamfer" (the paper's) or "symmetric" (nearest BOP symmetric equivalent)
+    # "chamfer" (the paper's) or "symmetric" (nearest BOP symmetric equivalent). Measured with
+    # cpu-small.yaml, 2,400 CPU steps, 20 held-out scenes: Chamfer AP 0.753 / AP25mm 0.643,
+    # symmetric 0.760 / 0.663 at the same step (0.706 vs 0.634 validation AP at step 900). The
+    # shipped training configs choose "symmetric"; the default stays the paper's.
+    rot_loss: str = "chamfer"
     loss_weights: dict[str, float] = field(default_factory=_default_loss_weights)
 
     def __post_init__(self):

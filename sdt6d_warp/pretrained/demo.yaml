@@ -44,6 +44,7 @@ targets:
   offset_beta: 0.002
   rot_points: 64
   rot_max_voxels: 512
+  rot_loss: symmetric
   loss_weights:
     roi: 1.0
     obj: 3.0
@@ -84,6 +85,11 @@ data:
   sensors: null
   obj_ids: null
   exclude_obj_ids: []
+  models_dir: null
+  frames:
+  - 50
+  - 51
+  - 52
   rotate_z: true
   tilt_deg: 5.0
   view_dropout: 0.0

@@ -18,6 +18,7 @@ model:
   attn_heads: 4
   offset_unit: 0.01
 targets:
+  rot_loss: symmetric  # measured: held-out AP 0.754-0.760 vs 0.753 with Chamfer (benchmarks/RESULTS.md)
   model_points: 1024
   rot_points: 64
   rot_max_voxels: 512

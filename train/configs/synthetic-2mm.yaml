@@ -5,6 +5,7 @@ model:
   voxel_size: 0.002
   num_classes: 8
 targets:
+  rot_loss: symmetric  # measured: held-out AP 0.754-0.760 vs 0.753 with Chamfer (benchmarks/RESULTS.md)
   rot_points: 256
   rot_max_voxels: 4096
 data:
