@@ -25,3 +25,27 @@ def device_name(device: str) -> str:
         import warp as wp
 
         return wp.get_device(device).name
+
+
+def median_seconds(fn, device: str, reps: int, warmup: int = 0) -> float:
+    """Median wall time of fn() in seconds over `reps` calls after `warmup` untimed ones, the
+    device synchronised (torch's CUDA stream) before and after every timed call."""
+    import statistics
+    import time
+
+    def sync():
+        if str(device).startswith("cuda"):
+            import torch
+
+            torch.cuda.synchronize(torch.device(device))
+
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(reps):
+        sync()
+        t0 = time.perf_counter()
+        fn()
+        sync()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)

@@ -11,8 +11,6 @@ point cloud), printed for reference only: no other implementation of SDT-6D exis
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import torch
 
@@ -25,25 +23,9 @@ from sdt6d_warp.model.losses import total_loss
 from sdt6d_warp.model.objects import ObjectSet
 from sdt6d_warp.model.sdt6d import SDT6D
 from sdt6d_warp.model.targets import BatchGT
-from _common import device_name  # noqa: E402
+from _common import device_name, median_seconds  # noqa: E402
 
 PAPER_FORWARD_S = {"tsdf": 0.78, "pc": 0.72}
-
-
-def sync(device):
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
-
-
-def timed(fn, device, reps):
-    times = []
-    for _ in range(reps):
-        sync(device)
-        t0 = time.perf_counter()
-        fn()
-        sync(device)
-        times.append(time.perf_counter() - t0)
-    return statistics.median(times)
 
 
 def main():
@@ -100,14 +82,14 @@ def main():
         model.eval()
         for _ in range(args.warmup):
             out = forward()
-        t_fwd = timed(forward, device, args.reps)
+        t_fwd = median_seconds(forward, str(device), args.reps)
         counts = (len(x), len(out.roi.coarse), len(out.lifted_index), len(out.selected))
         model.train()
         for _ in range(args.warmup):
             step()
         if device.type == "cuda":
             torch.cuda.reset_peak_memory_stats(device)
-        t_step = timed(step, device, args.reps)
+        t_step = median_seconds(step, str(device), args.reps)
         peak = torch.cuda.max_memory_allocated(device) / 2**30 if device.type == "cuda" else float("nan")
         rows.append((precision, counts, t_fwd, t_step, peak))
 
