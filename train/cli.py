@@ -120,6 +120,7 @@ def run_predict(args) -> int:
 
     from .checkpoint import load_model
     from .data import BopScenes
+    from .loop import build_objects
     from .predict import Predictor
 
     try:
@@ -129,18 +130,16 @@ def run_predict(args) -> int:
         model, config, _step = load_model(args.checkpoint, device)
         config.data.root = args.dataset
         if is_mvycb_root(args.dataset):  # MV-YCB SymMovCam: sequences of the checkpoint's frames
-            from .mvycb import MvYcbScenes, load_models, objects_from_models
+            from .mvycb import MvYcbScenes
 
-            if args.models_dir is not None:
-                config.data.models_dir = args.models_dir
+            config.data.source = "mvycb"
+            config.data.models_dir = args.models_dir or config.data.models_dir
             if config.data.models_dir is None:
                 raise UsageError(f"--dataset {args.dataset} is an MV-YCB folder: --models-dir (YCB-Video models) is needed")
-            t = config.targets
-            objects = objects_from_models(load_models(args.dataset, config.data.models_dir), config.data.obj_ids,
-                                          t.model_points, t.rot_points)
+            objects, _ = build_objects(config)
             scenes = MvYcbScenes(config.data, "val" if args.split == "test" else args.split, objects)
         else:
-            objects = _objects_for(config, args.dataset, args.split)
+            objects, _ = build_objects(config, split=args.split)
             scenes = BopScenes(config.data, args.split, objects)
     except (UsageError, ConfigError, FileNotFoundError, ValueError, BopFormatError) as exc:
         print(f"sdt6d predict: {exc}", file=sys.stderr)
@@ -150,21 +149,6 @@ def run_predict(args) -> int:
         n = predictor.predict_dataset(scenes, args.out, progress=not args.no_progress)
     print(f"wrote {n} estimates for {len(scenes)} groups to {args.out}")
     return 0
-
-
-def _objects_for(config, dataset_root, split: str):
-    """The model's objects in the class order it was trained with: the generator's parts for a
-    synthetic config, else the models of the dataset (config.data.obj_ids, or all of them)."""
-    from sdt6d_warp.data.bop import BopDataset
-    from sdt6d_warp.model.objects import ObjectSet
-
-    from .data import part_library
-
-    t = config.targets
-    if config.data.source == "synthetic":
-        return ObjectSet.from_part_library(part_library(config.data), t.model_points, t.rot_points)
-    dataset = BopDataset(dataset_root, split=split, sensors=config.data.sensors)
-    return ObjectSet.from_bop(dataset, config.data.obj_ids, t.model_points, t.rot_points)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -162,6 +162,14 @@ class ExperimentConfig:
         return to_dict(self)
 
 
+def autocast_settings(device, precision: str) -> tuple[bool, "object"]:
+    """(enabled, dtype) of torch.autocast for a precision: bf16 / fp16 on CUDA, none elsewhere."""
+    import torch
+
+    enabled = torch.device(device).type == "cuda" and precision != "fp32"
+    return enabled, torch.bfloat16 if precision == "bf16" else torch.float16
+
+
 def resolve_config_path(path: str | Path) -> Path:
     """A path as given, else a shipped config of that name in train/configs/."""
     p = Path(path)

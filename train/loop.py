@@ -37,7 +37,7 @@ from sdt6d_warp.model.objects import ObjectSet
 from sdt6d_warp.model.sdt6d import SDT6D
 
 from . import checkpoint as ckpt
-from .config import ExperimentConfig, dump_config
+from .config import ExperimentConfig, autocast_settings, dump_config
 from .distributed import DistributedContext, broadcast_from_main, gather_to_main, shard
 from .data import Batcher, BopScenes, SyntheticScenes, collate_scenes, environment_workers, part_library
 
@@ -46,8 +46,10 @@ class NonFiniteLoss(RuntimeError):
     """A loss term became NaN or infinite."""
 
 
-def build_objects(config: ExperimentConfig) -> tuple[ObjectSet, object]:
-    """(ObjectSet, the source of eval models: a PartLibrary or a BopDataset)."""
+def build_objects(config: ExperimentConfig, split: str | None = None) -> tuple[ObjectSet, object]:
+    """(ObjectSet in the class order the model is trained with, the source of eval models: a
+    PartLibrary, YCB model points or a BopDataset). `split`: the BOP split whose dataset gives the
+    models (default the training split; the models are the dataset's, whichever split)."""
     d, t = config.data, config.targets
     if d.source == "synthetic":
         library = part_library(d)
@@ -59,7 +61,7 @@ def build_objects(config: ExperimentConfig) -> tuple[ObjectSet, object]:
         return objects_from_models(models, d.obj_ids, t.model_points, t.rot_points), models
     from sdt6d_warp.data.bop import BopDataset
 
-    dataset = BopDataset(d.root, split=d.train_split, sensors=d.sensors)
+    dataset = BopDataset(d.root, split=split or d.train_split, sensors=d.sensors)
     return ObjectSet.from_bop(dataset, d.obj_ids, t.model_points, t.rot_points), dataset
 
 
@@ -152,8 +154,7 @@ class Trainer:
                                            weight_decay=tc.weight_decay)
         self.scheduler = torch.optim.lr_scheduler.LambdaLR(
             self.optimizer, lambda s: lr_lambda(s, tc.warmup_steps, self.total_steps, tc.min_lr_ratio))
-        self.use_autocast = self.device.type == "cuda" and tc.precision != "fp32"
-        self.autocast_dtype = torch.bfloat16 if tc.precision == "bf16" else torch.float16
+        self.use_autocast, self.autocast_dtype = autocast_settings(self.device, tc.precision)
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.device.type == "cuda" and tc.precision == "fp16")
         self.epoch, self.step_in_epoch, self.global_step = 0, 0, 0
         self.best = -math.inf

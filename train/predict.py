@@ -22,7 +22,7 @@ from sdt6d_warp.model.decode import decode
 from sdt6d_warp.model.objects import ObjectSet
 from sdt6d_warp.model.sdt6d import SDT6D
 
-from .config import ExperimentConfig
+from .config import ExperimentConfig, autocast_settings
 from .data import Batcher, TrainScene
 
 
@@ -31,8 +31,7 @@ class Predictor:
         self.model, self.objects, self.config = model, objects, config
         self.device = torch.device(device)
         self.batcher = batcher or Batcher(config.model, config.data, self.device, config.train.seed)
-        self.use_autocast = self.device.type == "cuda" and config.train.precision != "fp32"
-        self.autocast_dtype = torch.bfloat16 if config.train.precision == "bf16" else torch.float16
+        self.use_autocast, self.autocast_dtype = autocast_settings(self.device, config.train.precision)
 
     @torch.no_grad()
     def detect(self, scenes: list[TrainScene]):

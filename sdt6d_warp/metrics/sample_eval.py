@@ -21,10 +21,13 @@ def image_gt_of_sample(sample) -> tuple[tuple[int, int], ImageGT]:
     """((scene_id, im_id of the reference view), ImageGT) of one MultiViewSample."""
     ref = sample.reference_view
     poses = sample.poses_m2c(ref)
-    instances = [GTInstance(int(sample.obj_ids[i]), poses[i, :3, :3], poses[i, :3, 3],
-                            float(np.nan_to_num(sample.visib_fract[i, ref], nan=1.0)))
-                 for i in range(sample.num_objects)]
     key = (int(sample.scene_id), int(sample.image_ids[ref]))
+    visib = np.asarray(sample.visib_fract[:, ref], np.float64)
+    if np.isnan(visib).any():  # BOP AP ignores GT under 10 % visible: it cannot be guessed
+        raise ValueError(f"scene {key[0]} image {key[1]}: no visib_fract for GT "
+                         f"{np.flatnonzero(np.isnan(visib)).tolist()} in the reference view; BOP scoring needs it")
+    instances = [GTInstance(int(sample.obj_ids[i]), poses[i, :3, :3], poses[i, :3, 3], float(visib[i]))
+                 for i in range(sample.num_objects)]
     return key, ImageGT(instances, sample.Ks[ref], sample.image_sizes[ref][0])
 
 

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 import torch
 
 from ..cluster import dbscan
@@ -31,6 +30,7 @@ from ..icp import batched_icp
 from ..sparse.ops import voxel_centers
 from ..sparse.tensor import SparseTensor
 from .config import DecodeConfig
+from .heads import ranks_within
 from .objects import ObjectSet
 from .sdt6d import SDT6DOutput
 
@@ -66,24 +66,13 @@ def project_to_rotation(M: torch.Tensor) -> torch.Tensor:
     return (U @ D @ Vh).float()
 
 
-def _ranks_within(groups: torch.Tensor, score: torch.Tensor, num_groups: int) -> torch.Tensor:
-    """Rank of each element inside its group by descending score (ties: lower index first)."""
-    order = torch.argsort(-score, stable=True)
-    order = order[torch.argsort(groups[order], stable=True)]
-    counts = torch.bincount(groups, minlength=num_groups)
-    start = torch.cumsum(counts, 0) - counts
-    rank = torch.empty_like(groups)
-    rank[order] = torch.arange(len(groups), device=groups.device) - start[groups[order]]
-    return rank
-
-
 def align_to_reference(R: torch.Tensor, group: torch.Tensor, conf: torch.Tensor, num_groups: int,
                        symmetries: torch.Tensor) -> torch.Tensor:
     """Each rotation R_i (M, 3, 3) replaced by R_i S (S among its symmetries (M, S, 3, 3)) nearest,
     in the Frobenius norm, to the most confident rotation of its group."""
     if symmetries.shape[1] == 1:
         return R
-    rank = _ranks_within(group, conf, num_groups)
+    rank = ranks_within(group, conf, num_groups)
     ref_row = torch.zeros(num_groups, dtype=torch.long, device=R.device)
     ref_row[group[rank == 0]] = torch.nonzero(rank == 0).squeeze(1)
     ref = R[ref_row[group]]
@@ -126,7 +115,7 @@ def aggregate_votes(x: SparseTensor, out: SDT6DOutput, objects: ObjectSet, confi
     size = torch.bincount(cl, minlength=n_clusters)
     take = torch.maximum(torch.ceil(config.top_fraction * size.float()).long(),
                          torch.full_like(size, config.top_min)).clamp(max=size)
-    chosen = _ranks_within(cl, conf, n_clusters) < take[cl]
+    chosen = ranks_within(cl, conf, n_clusters) < take[cl]
     cc = cl[chosen]
     n_chosen = torch.bincount(cc, minlength=n_clusters).clamp(min=1)
     centre = torch.zeros((n_clusters, 3), dtype=torch.float64, device=device)
@@ -141,7 +130,7 @@ def aggregate_votes(x: SparseTensor, out: SDT6DOutput, objects: ObjectSet, confi
     score = mean_conf * (1 - torch.exp(-size.float() / config.score_size_scale))
     cluster_batch = torch.zeros(n_clusters, dtype=torch.long, device=device).index_put_((cl,), batch[member])
     # at most max_per_scene per scene, best first
-    keep = _ranks_within(cluster_batch, score, x.batch_size) < config.max_per_scene
+    keep = ranks_within(cluster_batch, score, x.batch_size) < config.max_per_scene
     order = torch.nonzero(keep).squeeze(1)
     order = order[torch.argsort(-score[order], stable=True)]
     order = order[torch.argsort(cluster_batch[order], stable=True)]
@@ -186,7 +175,3 @@ def decode(x: SparseTensor, out: SDT6DOutput, objects: ObjectSet, config: Decode
     det = aggregate_votes(x, out, objects, config)
     return det if icp_points is None else refine(det, icp_points, objects, config)
 
-
-def poses_in_camera(poses_m2w: torch.Tensor | np.ndarray, T_w2c: np.ndarray) -> np.ndarray:
-    """(L, 4, 4) model->camera poses from model->world ones and a world->camera extrinsic."""
-    return np.asarray(T_w2c, np.float64) @ np.asarray(torch.as_tensor(poses_m2w).detach().cpu(), np.float64)

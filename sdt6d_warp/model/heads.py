@@ -56,6 +56,18 @@ class ObjectnessHead(nn.Module):
                                 self.cls_logit(cls_hidden))
 
 
+def ranks_within(groups: torch.Tensor, score: torch.Tensor, num_groups: int) -> torch.Tensor:
+    """(M,) rank of each element inside its group (0 = highest score; ties go to the lower
+    index): one stable sort by (group, -score). groups (M,) int64 in 0..num_groups-1."""
+    order = torch.argsort(-score, stable=True)
+    order = order[torch.argsort(groups[order], stable=True)]
+    counts = torch.bincount(groups, minlength=num_groups)
+    start = torch.cumsum(counts, 0) - counts
+    rank = torch.empty_like(groups)
+    rank[order] = torch.arange(len(groups), device=groups.device) - start[groups[order]]
+    return rank
+
+
 def adaptive_topk(scores: torch.Tensor, batch: torch.Tensor, batch_size: int, tau: float, k_min: int, k_max: int,
                   force_keep: torch.Tensor | None = None) -> torch.Tensor:
     """Indices (ascending) of the voxels kept per scene: the K_b highest `scores` of scene b with
@@ -72,13 +84,7 @@ def adaptive_topk(scores: torch.Tensor, batch: torch.Tensor, batch_size: int, ta
     n_b = torch.bincount(batch, minlength=batch_size)
     above = torch.bincount(batch, weights=(s > tau).float(), minlength=batch_size).long()
     k_b = torch.minimum(above.clamp(min=k_min, max=k_max), n_b)
-    # one stable sort by (scene, -score): descending scores inside each scene, lower index first on ties
-    order = torch.argsort(-s, stable=True)
-    order = order[torch.argsort(batch[order], stable=True)]
-    start = torch.cumsum(n_b, 0) - n_b
-    rank = torch.arange(m, device=device) - start[batch[order]]
-    keep = torch.zeros(m, dtype=torch.bool, device=device)
-    keep[order] = rank < k_b[batch[order]]
+    keep = ranks_within(batch, s, batch_size) < k_b[batch]
     if force_keep is not None:
         keep |= force_keep.to(device=device, dtype=torch.bool)
     return torch.nonzero(keep).squeeze(1)

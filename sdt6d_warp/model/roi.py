@@ -35,10 +35,6 @@ class RoIOutput:
     attention: torch.Tensor  # (Nc,) a of Eq. 5
     keep: torch.Tensor  # (Nc,) bool, a > kappa
 
-    @property
-    def heatmap(self) -> torch.Tensor:
-        return torch.sigmoid(self.logits.float())
-
 
 class RoIHead(nn.Module):
     def __init__(self, config: ModelConfig):
