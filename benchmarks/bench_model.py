@@ -53,7 +53,7 @@ def main():
     cfg = ModelConfig(representation=args.representation, voxel_size=args.voxel, num_classes=len(lib))
     fuser = SceneFuser(cfg.representation, cfg.voxel_size, device)
     fused = fuser.fuse_sample(sample)
-    x = batch_scenes([fused], cfg.representation, cfg.voxel_size)
+    x = batch_scenes([fused], cfg)
     gt = BatchGT.from_scenes([sample.poses_m2w], [objects.class_of(sample.obj_ids)], device)
     model = SDT6D(cfg).to(device)
     crit = SDT6DCriterion(cfg, TargetConfig(), objects)

@@ -127,7 +127,7 @@ def run_scene(name, sample, models, objects, args, device):
 
         def fuse():
             f = fuser.fuse_sample(sample)
-            return f, batch_scenes([f], representation, m.voxel_size)
+            return f, batch_scenes([f], m)
 
         t_fuse, (fused, x) = timed(fuse, device, args.reps, args.warmup)
         autocast = dict(device_type=device.type, dtype=torch.bfloat16,

@@ -47,7 +47,7 @@ def main():
     stats = {}
     for k in range(args.scenes):
         sample = gen.generate(args.seed, scene_index=k).sample
-        x = batch_scenes([fuser.fuse_sample(sample)], mc.representation, mc.voxel_size)
+        x = batch_scenes([fuser.fuse_sample(sample)], mc)
         gt = BatchGT.from_scenes([sample.poses_m2w], [objects.class_of(sample.obj_ids)], args.device)
         inst = assign_voxels(x, gt, objects, TargetConfig().object_distance_for(mc.voxel_size))
         fg = inst >= 0

@@ -36,7 +36,7 @@ def make_batch(scenes, representation, device):
     lib, samples = scenes
     objects = ObjectSet.from_part_library(lib, surface_count=512, rot_count=32)
     fuser = SceneFuser(representation, 0.004, device)
-    x = batch_scenes([fuser.fuse_sample(s) for s in samples], representation, 0.004)
+    x = batch_scenes([fuser.fuse_sample(s) for s in samples], ModelConfig(representation=representation, voxel_size=0.004))
     gt = BatchGT.from_scenes([s.poses_m2w for s in samples], [objects.class_of(s.obj_ids) for s in samples], device)
     return x, gt, objects.to(device)
 
@@ -45,8 +45,8 @@ def make_batch(scenes, representation, device):
 def test_every_stage_has_shapes_and_finite_gradients(scenes, representation, device):
     torch.manual_seed(0)
     x, gt, objects = make_batch(scenes, representation, device)
-    assert x.features.shape[1] == 4 and x.batch_size == 2
     cfg = small_config(representation)
+    assert x.features.shape[1] == cfg.in_channels and x.batch_size == 2
     model = SDT6D(cfg).to(device)
     crit = SDT6DCriterion(cfg, TargetConfig(rot_points=32, rot_max_voxels=200, model_points=512), objects)
     instance = crit.assign(x, gt)

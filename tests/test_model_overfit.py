@@ -61,7 +61,7 @@ def _overfit_and_decode():
                       pose_stages=1, attn_heads=4)
     tc = TargetConfig(model_points=1024, rot_points=64, rot_max_voxels=512, rot_loss=ROT_LOSS)
     fused = SceneFuser("pc", 0.004).fuse_sample(sample)
-    x = batch_scenes([fused], "pc", 0.004)
+    x = batch_scenes([fused], cfg)
     gt = BatchGT.from_scenes([sample.poses_m2w], [objects.class_of(sample.obj_ids)])
     model = SDT6D(cfg)
     crit = SDT6DCriterion(cfg, tc, objects)

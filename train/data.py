@@ -8,10 +8,15 @@ DataLoader with workers can prepare them; fusion runs in the main process on the
 
 Augmentation is keyed by (seed, epoch, item): the same run draws the same augmentation, which is
 what makes a resumed run reproduce an uninterrupted one. Depth noise and view dropout change the
-depth maps before fusion; the world rotation (about z, plus a small tilt) is applied after fusion
-to the fused points and to the GT poses alike, which is equivalent for the point cloud and, for
-the TSDF, moves the voxel centres with their phi (they are re-voxelised), so fused inputs can be
-cached on disk before it.
+depth maps before fusion. The world rotation A (about z, plus a small tilt) moves the GT poses to
+A T and must give the network exactly what inference would give for views taken in that world:
+- TSDF: the views are fused in the augmented world (extrinsics T_w2c A^-1), so the voxel grid is
+  the augmented world's grid, as at inference. Rotating a fused TSDF's voxel centres instead and
+  voxelising them again merges voxels (13 % of a 2 mm bin) and leaves them off their centres.
+- PC: the fused points are rotated (exact: back-projection commutes with a rigid motion), so the
+  voxelisation happens after the rotation in both cases.
+The disk cache (data.cache_dir) therefore holds unaugmented scenes only: every PC scene, and the
+TSDF scenes of validation or of training without world rotation.
 """
 from __future__ import annotations
 
@@ -169,7 +174,13 @@ def augment_views(sample: MultiViewSample, config: DataConfig, rng: np.random.Ge
                    instance_masks=None if sample.instance_masks is None else pick(sample.instance_masks))
 
 
+def move_world(sample: MultiViewSample, A: np.ndarray) -> MultiViewSample:
+    """The same views in the world moved by A (4, 4): extrinsics T_w2c A^-1, poses A T."""
+    return replace(sample, T_w2c=sample.T_w2c @ np.linalg.inv(A), poses_m2w=A @ sample.poses_m2w)
+
+
 def transform_fused(scene: FusedScene, A: np.ndarray) -> FusedScene:
+    """A fused point cloud moved by A (4, 4); exact for the point cloud only (see the docstring)."""
     R = torch.as_tensor(A[:3, :3], dtype=torch.float64, device=scene.points.device)
     t = torch.as_tensor(A[:3, 3], dtype=torch.float64, device=scene.points.device)
     move = lambda p: (p.double() @ R.T + t).float()  # noqa: E731
@@ -205,13 +216,21 @@ class Batcher:
                                 model_config.tsdf_max_abs_phi)
         self.cache_dir = Path(data_config.cache_dir) if data_config.cache_dir else None
 
+    def _rotates(self, train: bool) -> bool:
+        return train and (self.data_config.rotate_z or self.data_config.tilt_deg > 0)
+
     def _cacheable(self, train: bool) -> bool:
         d = self.data_config
-        return self.cache_dir is not None and not (train and (d.view_dropout > 0 or d.depth_noise > 0))
+        if self.cache_dir is None or (train and (d.view_dropout > 0 or d.depth_noise > 0)):
+            return False
+        # a TSDF under world rotation is fused in the rotated world: nothing to reuse
+        return not (self.model_config.representation == "tsdf" and self._rotates(train))
 
     def _cache_path(self, scene: TrainScene) -> Path:
         m = self.model_config
-        name = f"{scene.key}-v{scene.sample.num_views}-{m.representation}-{m.voxel_size * 1e3:g}mm-phi{m.tsdf_max_abs_phi:g}"
+        # "-w": TSDF features hold phi and weight (files of the phi-only layout are not read)
+        name = (f"{scene.key}-v{scene.sample.num_views}-{m.representation}-{m.voxel_size * 1e3:g}mm"
+                f"-phi{m.tsdf_max_abs_phi:g}-w")
         return self.cache_dir / f"{name}.npz"
 
     def fuse(self, scene: TrainScene, sample: MultiViewSample, train: bool) -> FusedScene:
@@ -238,14 +257,17 @@ class Batcher:
         for scene in scenes:
             rng = _rng(self.seed, epoch, scene.key)
             sample = augment_views(scene.sample, self.data_config, rng) if train else scene.sample
-            f = self.fuse(scene, sample, train)
             A = world_transform(self.data_config, rng) if train else np.eye(4)
-            if train:
-                f = transform_fused(f, A)
+            if self.model_config.representation == "tsdf" and self._rotates(train):
+                f = self.fuser.fuse_sample(move_world(sample, A))
+            else:
+                f = self.fuse(scene, sample, train)
+                if train:
+                    f = transform_fused(f, A)
             fused.append(f)
             poses.append(A @ scene.sample.poses_m2w)
             transforms.append(A)
-        x = batch_scenes(fused, self.model_config.representation, self.model_config.voxel_size)
+        x = batch_scenes(fused, self.model_config)
         gt = BatchGT.from_scenes(poses, [s.classes for s in scenes], device=self.device)
         return Batch(x, gt, fused, scenes, poses, transforms)
 

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 REPRESENTATIONS = ("tsdf", "pc")
+TSDF_FEATURES = ("phi", "phi_weight")
 NORMS = ("batch", "layer")
 SIGMA_UNITS = ("mm", "fine", "coarse")
 WINDOW_BRANCHES = ("small", "medium")
@@ -146,9 +147,10 @@ def _choice(name: str, value, choices) -> None:
 class ModelConfig:
     """Shape of the network (paper Sec. 3.3-3.6).
 
-    Input: `representation` "tsdf" (the sparse TSDF read-out, features mean phi + centroid offset)
-    or "pc" (the fused point cloud, features log(1 + count) + centroid offset), 4 channels either
-    way, voxelised at `voxel_size` metres. `tsdf_max_abs_phi` keeps only TSDF voxels with
+    Input: `representation` "tsdf" (the sparse TSDF read-out P_sdf: the voxels' positions, and as
+    features `tsdf_features`: "phi" alone or "phi_weight", phi and log(1 + observation weight)) or
+    "pc" (the fused point cloud, features log(1 + count) + centroid offset, 4 channels),
+    voxelised at `voxel_size` metres. `tsdf_max_abs_phi` keeps only TSDF voxels with
     |phi| <= it (1.0 keeps the whole band, as the paper).
 
     Stages: a stem of `stem_blocks` residual SubM blocks at theta; the RoI U-Net on the
@@ -163,6 +165,7 @@ class ModelConfig:
     representation: str = "tsdf"
     voxel_size: float = 0.002
     tsdf_max_abs_phi: float = 1.0
+    tsdf_features: str = "phi"
     num_classes: int = 8  # object classes; logits have num_classes + 1 channels, channel 0 background
     stem_channels: int = 32
     stem_blocks: int = 1
@@ -191,6 +194,7 @@ class ModelConfig:
     def __post_init__(self):
         _choice("representation", self.representation, REPRESENTATIONS)
         _positive("voxel_size", self.voxel_size)
+        _choice("tsdf_features", self.tsdf_features, TSDF_FEATURES)
         _check(0 < self.tsdf_max_abs_phi <= 1, f"tsdf_max_abs_phi must be in (0, 1], got {self.tsdf_max_abs_phi}")
         for name in ("num_classes", "stem_channels", "coarse_factor", "obj_channels", "cls_hidden", "pose_channels",
                      "attn_heads", "topk_max"):
@@ -220,6 +224,8 @@ class ModelConfig:
 
     @property
     def in_channels(self) -> int:
+        if self.representation == "tsdf":
+            return {"phi": 1, "phi_weight": 2}[self.tsdf_features]
         return 4
 
 

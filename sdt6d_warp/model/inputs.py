@@ -10,8 +10,12 @@ theta). One SparseTSDF is reused across scenes (reset between them; its block ta
 scene needs).
 
 `batch_scenes` voxelises several fused scenes into one SparseTensor (batch index per scene, each
-scene with its own origin) with 4 feature channels: TSDF: mean phi and the centroid offset of the
-voxel's points from its centre in units of theta; PC: log(1 + point count) and that offset.
+scene with its own origin) with the channels the ModelConfig names (`ModelConfig.in_channels`):
+  TSDF  phi ("phi"), or phi and log(1 + observation weight) ("phi_weight"). The TSDF's points are
+        its voxel centres on the network's own grid, so one voxel holds one point and a centroid
+        offset would be 0 in every voxel: the TSDF carries no offset channels.
+  PC    log(1 + point count) and the centroid offset of the voxel's points from its centre, in
+        units of theta (4 channels).
 """
 from __future__ import annotations
 
@@ -26,8 +30,9 @@ from ..sparse.tensor import SparseTensor
 
 @dataclass
 class FusedScene:
-    """One scene's fused input: points (P, 3) float32 world metres, point features (P, 1) (phi for
-    TSDF, None for PC), and icp_points (Q, 3) float32, the scene surface for refinement."""
+    """One scene's fused input: points (P, 3) float32 world metres, point features (P, 2) (TSDF:
+    phi and the observation weight of each voxel; None for PC), and icp_points (Q, 3) float32, the
+    scene surface for refinement."""
 
     points: torch.Tensor
     point_features: torch.Tensor | None
@@ -76,26 +81,37 @@ class SceneFuser:
                                       voxel_size=self.voxel_size)
         volume = self._tsdf()
         volume.integrate_views(views, Ks, T_w2c, depth_scale=1.0, depth_max=self.depth_max)
-        p_sdf = volume.to_points_sdf()
+        # P_sdf (x, y, z, phi) of the observed voxels, with each voxel's observation weight beside phi
+        centres, phi, weight = volume.voxels()
         if self.tsdf_max_abs_phi < 1.0:
-            p_sdf = p_sdf[p_sdf[:, 3].abs() <= self.tsdf_max_abs_phi]
-        return FusedScene(p_sdf[:, :3].float().contiguous(), p_sdf[:, 3:4].float().contiguous(), icp_points.float())
+            keep = phi.abs() <= self.tsdf_max_abs_phi
+            centres, phi, weight = centres[keep], phi[keep], weight[keep]
+        features = torch.stack([phi, weight], dim=1).float().contiguous()
+        return FusedScene(centres.float().contiguous(), features, icp_points.float())
 
     def fuse_sample(self, sample) -> FusedScene:
         """A MultiViewSample (data.sample) fused."""
         return self.fuse(sample.depths, sample.Ks, sample.T_w2c)
 
 
-def batch_scenes(scenes: list[FusedScene], representation: str, voxel_size: float) -> SparseTensor:
-    """One SparseTensor over the scenes (batch index = position in the list), 4 channels."""
+def batch_scenes(scenes: list[FusedScene], config) -> SparseTensor:
+    """One SparseTensor over the scenes (batch index = position in the list) with the input channels
+    of `config` (a ModelConfig: representation, voxel_size, tsdf_features)."""
     if not scenes:
         raise ValueError("batch_scenes needs at least one scene")
+    representation, voxel_size = config.representation, config.voxel_size
     device = scenes[0].points.device
     points = torch.cat([s.points for s in scenes])
     batch = torch.cat([torch.full((len(s.points),), i, dtype=torch.int32, device=device) for i, s in enumerate(scenes)])
     if representation == "tsdf":
-        phi = torch.cat([s.point_features for s in scenes])
-        x, _, _ = voxelize(points, phi, voxel_size, batch=batch, batch_size=len(scenes), centroid_offset=True)
+        if any(s.point_features is None or s.point_features.shape[1] != 2 for s in scenes):
+            raise ValueError("batch_scenes: TSDF scenes need point_features (P, 2) of phi and weight (SceneFuser's)")
+        phi_weight = torch.cat([s.point_features for s in scenes])
+        if config.tsdf_features == "phi_weight":
+            features = torch.stack([phi_weight[:, 0], torch.log1p(phi_weight[:, 1])], dim=1)
+        else:
+            features = phi_weight[:, :1]
+        x, _, _ = voxelize(points, features, voxel_size, batch=batch, batch_size=len(scenes))
         return x
     x, point_to_voxel, _ = voxelize(points, None, voxel_size, batch=batch, batch_size=len(scenes),
                                     centroid_offset=True)
