@@ -4,7 +4,7 @@ The dense products run in torch (cuBLAS / the CPU BLAS); these kernels move rows
   gather_rows_kernel   A[p] = X[idx[p]] (zero row where idx is -1): the per-pair operand
   im2col_kernel        A[r, k*C:(k+1)*C] = X[nbr[row0 + r, k]]: the output-major operand
   reduce_pairs_kernel  Y[o] = bias + sum_k B[pos[o, k]]: sums the per-pair products of each site
-                       in offset order
+                       in offset order, over the whole pair list or one piece of it at a time
   scatter_add_kernel   Y[idx[p]] += B[p] for the pairs of ONE offset, whose targets are distinct,
                        so plain (non-atomic) adds are race-free; offsets run one after another
 None uses float atomics, so results are bitwise reproducible. Feature rows are gathered as raw
@@ -93,21 +93,30 @@ def im2col_kernel(
 def reduce_pairs_kernel(
     products: wp.array2d(dtype=Any),
     pos: wp.array2d(dtype=wp.int32),
+    k0: int,
+    k1: int,
+    p0: int,
+    p1: int,
     bias: wp.array(dtype=Any),
     has_bias: int,
+    accumulate: int,
     width: int,
     out: wp.array2d(dtype=Any),
 ):
+    # one piece of the pair list: offsets k0 .. k1 - 1, pairs p0 .. p1 - 1 (products[p - p0]);
+    # a site's sum runs in offset order whether the pairs come in one piece or in several
     o, chunk = wp.tid()
     c0 = chunk * width
     for c in range(c0, wp.min(c0 + width, out.shape[1])):
         acc = out.dtype(0.0)
-        if has_bias != 0:
+        if accumulate != 0:
+            acc = out[o, c]
+        elif has_bias != 0:
             acc = bias[c]
-        for k in range(pos.shape[1]):
+        for k in range(k0, k1):
             p = pos[o, k]
-            if p >= 0:
-                acc += out.dtype(products[p, c])
+            if p >= p0 and p < p1:
+                acc += out.dtype(products[p - p0, c])
         out[o, c] = acc
 
 

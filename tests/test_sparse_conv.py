@@ -174,6 +174,49 @@ def _check_offset_loop_chunks(device, strided):
         assert rows == {16}
 
 
+@pytest.mark.parametrize("workspace_pairs", [1, 7, 40, 10**6])
+@pytest.mark.parametrize("strided", [False, True])
+def test_gather_mm_pieces_match_dense_and_the_unchunked_result(device, strided, workspace_pairs):
+    """A workspace of a few pairs runs the pair list in many pieces (offsets grouped, large offsets
+    cut into runs): the result still equals the dense reference, and forward and dgrad equal the
+    one-piece result bit for bit (wgrad to rounding: a cut offset adds its runs)."""
+    from sdt6d_warp.sparse.conv_config import configured
+    from sdt6d_warp.sparse.conv_gather_mm import pieces
+
+    shape = [10, 9, 8]
+    idx = _sites(33, shape=shape, density=0.25)
+    if strided:
+        kmap = build_conv_map(idx.to(device), shape, BATCH, 3, 2, 1)
+        conv = lambda d, w, b: F.conv3d(d, w.permute(0, 4, 1, 2, 3), b, stride=2, padding=1)  # noqa: E731
+    else:
+        kmap = build_subm_map(idx.to(device), shape, BATCH, 3)
+        conv = lambda d, w, b: F.conv3d(d, w.permute(0, 4, 1, 2, 3), b, padding=1)  # noqa: E731
+    cin, cout = 8, 12
+    pair_bytes = (cin + cout) * 4
+    offsets = kmap.pairs().offsets
+    with configured(gather_mm_workspace_bytes=workspace_pairs * pair_bytes):
+        plan = pieces(offsets, pair_bytes)
+        # the pieces tile the pair list in order, each within the budget (an offset over budget is
+        # cut into runs) and inside the offsets it names
+        assert [p[2] for p in plan[1:]] == [p[3] for p in plan[:-1]] and plan[0][2] == 0 and plan[-1][3] == offsets[-1]
+        assert all(0 < p1 - p0 <= workspace_pairs for _, _, p0, p1 in plan)
+        assert all(offsets[k0] <= p0 and p1 <= offsets[k1] for k0, k1, p0, p1 in plan)
+        _check_against_dense(device, "gather_mm", idx, kmap, conv, cin=cin, cout=cout, dtype=torch.float32)
+        g = torch.Generator().manual_seed(5)
+        x = torch.randn(kmap.num_in, cin, generator=g).to(device).requires_grad_(True)
+        w = torch.randn(cout, 3, 3, 3, cin, generator=g).to(device).requires_grad_(True)
+        b = torch.randn(cout, generator=g).to(device)
+        grad = torch.randn(kmap.num_out, cout, generator=g).to(device)
+        y = sparse_conv(x, w, b, kmap, algo="gather_mm")
+        dx, dw = torch.autograd.grad(y, (x, w), grad)
+    if workspace_pairs < offsets[-1]:
+        assert len(plan) > 1
+    y1 = sparse_conv(x, w, b, kmap, algo="gather_mm")  # the default workspace: one piece here
+    dx1, dw1 = torch.autograd.grad(y1, (x, w), grad)
+    assert torch.equal(y, y1) and torch.equal(dx, dx1)
+    torch.testing.assert_close(dw, dw1, atol=1e-5, rtol=1e-5)
+
+
 @pytest.mark.parametrize("algo", ALGORITHMS)
 def test_empty_input(device, algo):
     empty = torch.zeros((0, 4), dtype=torch.int32, device=device)

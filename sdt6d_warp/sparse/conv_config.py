@@ -22,6 +22,9 @@ class ConvConfig:
     default_algo: dict = field(default_factory=lambda: {"cpu": "offset_loop", "cuda": "gather_mm"})
     # rows of an im2col chunk are capped so one chunk stays near this many bytes
     im2col_chunk_bytes: int = 1 << 27
+    # the pair buffers of one gather_mm call (gathered rows and products) stay under this many
+    # bytes: the pair list runs in pieces (conv_gather_mm.py), with the same results
+    gather_mm_workspace_bytes: int = 1 << 29
     # output rows of one offset_loop chunk on the CPU: about this many bytes of rows (a chunk's
     # outputs, inputs and buffers fit the L2 cache together), and no fewer rows than the minimum
     # (host cost per piece)

@@ -9,9 +9,10 @@ An inverse conv runs the same three formulas with nbr_out and nbr_in swapped.
 
 Algorithms (same results up to float rounding order; pick with `algo=` or set_default_algo;
 their tuning sizes are conv_config.CONV_CONFIG's):
-  gather_mm    the map's pairs grouped by offset: one Warp gather of all pair rows, one torch
-               matmul per offset over exactly that offset's pairs, one Warp reduction per site
-               (few launches, large buffers: the CUDA default).
+  gather_mm    (conv_gather_mm.py) the map's pairs grouped by offset: one Warp gather of the
+               pair rows, one torch matmul per offset over exactly that offset's pairs, one Warp
+               reduction per site, in pieces of the pair list that keep the buffers under
+               gather_mm_workspace_bytes (few launches, large buffers: the CUDA default).
   offset_loop  spconv's "Native" dataflow: per offset, gather its pairs, matmul, scatter-add into
                the outputs (distinct within an offset, so no atomics). On the CPU (its default)
                the output rows are cut into chunks of about cpu_chunk_bytes and all offsets run
@@ -35,15 +36,15 @@ Warp kernels run on torch's current stream on the device of the features.
 from __future__ import annotations
 
 import torch
-import warp as wp
 from torch.amp import custom_bwd, custom_fwd
 
-from .. import _arrays
-from ..kernels import sparse_conv as K
 from . import conv_config
 from .conv_config import ALGORITHMS
+from .conv_gather_mm import backward_gather_mm, forward_gather_mm
+from .conv_rows import _PairChunks, im2col
 from .conv_tiles import accum_dtype, backward_warp_tiles, forward_warp_tiles
 from .kernel_map import KernelMap
+
 
 def set_default_algo(algo: str, device_type: str | None = None) -> None:
     """Choose the algorithm used when a call passes algo=None ('cpu', 'cuda' or both); the same
@@ -55,184 +56,6 @@ def set_default_algo(algo: str, device_type: str | None = None) -> None:
 
 def default_algo(device: torch.device) -> str:
     return conv_config.current().default_algo["cuda" if device.type == "cuda" else "cpu"]
-
-
-def _word_size(*tensors: torch.Tensor, largest: int = 256) -> int:
-    """Bytes moved per element when copying rows between `tensors` (same row width): up to
-    `largest` (256 or 64) on the CPU and 16 on CUDA (coalesced) where the rows allow it, else 4
-    or 2. CUDA also needs every data address aligned to the word; the CPU only to the word's
-    scalars (its words are arrays of int32 or int16, which x86 loads unaligned)."""
-    t = tensors[0]
-    row_bytes = t.shape[1] * t.element_size()
-    if t.is_cuda:
-        return next(size for size in (16, 4, 2)
-                    if row_bytes % size == 0 and all(u.data_ptr() % size == 0 for u in tensors))
-    return next(size for size in (256, 64, 16, 4, 2) if size <= largest and row_bytes % size == 0
-                and all(u.data_ptr() % min(size, 4) == 0 for u in tensors))
-
-
-_WORD = {256: K.vec64i, 64: K.vec16i, 16: wp.vec4i}
-
-
-def _words(t: torch.Tensor, size: int) -> wp.array:
-    """The rows of a contiguous 2-D tensor as a Warp array of raw words of `size` bytes."""
-    t = t.detach()
-    row_bytes = t.shape[1] * t.element_size()
-    if size in _WORD:
-        return wp.from_torch(t.view(torch.int32).view(t.shape[0], row_bytes // size, size // 4), dtype=_WORD[size])
-    return wp.from_torch(t.view(torch.int32) if size == 4 else t.view(torch.int16))
-
-
-_VECTOR = {(torch.float32, 64): K.vec64f, (torch.float32, 16): K.vec16f, (torch.float32, 4): wp.vec4f,
-           (torch.float64, 4): wp.vec4d}
-
-
-def _lane_count(t: torch.Tensor, *others: torch.Tensor, largest: int = 16) -> int:
-    """Channels summed per element by the reduce / scatter kernels (64, 16, 4 or 1, at most
-    `largest`): the widest vector that divides the channels (and, on CUDA, the data addresses)
-    of every tensor involved; on the CPU the vectors are arrays of scalars, loaded unaligned."""
-    cuda = _arrays.device_of(t).startswith("cuda")
-    for lanes in ((4,) if cuda else (64, 16, 4)):
-        align = lanes * t.element_size() if cuda else t.element_size()
-        if lanes <= largest and (t.dtype, lanes) in _VECTOR and t.shape[-1] % lanes == 0 and all(
-                u.dtype == t.dtype and u.data_ptr() % align == 0 for u in (t, *others)):
-            return lanes
-    return 1
-
-
-def _lanes(t: torch.Tensor, lanes: int) -> wp.array:
-    """A float tensor (rows, C) or a bias (C,) as Warp scalars or as vectors of `lanes` channels."""
-    t = t.detach()
-    if lanes > 1:
-        return wp.from_torch(t.view(*t.shape[:-1], t.shape[-1] // lanes, lanes), dtype=_VECTOR[(t.dtype, lanes)])
-    return wp.from_torch(t)
-
-
-def _split(width: int, device: str) -> tuple[int, int]:
-    """(threads per row, elements per thread): one element per thread on CUDA, a row on the CPU."""
-    if device.startswith("cuda"):
-        return max(1, width), 1
-    return 1, max(1, width)
-
-
-def gather_rows(x: torch.Tensor, idx: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
-    """x[idx] with a zero row for idx == -1 (Warp kernel), into `out` when given."""
-    if out is None:
-        out = torch.empty((idx.shape[0], x.shape[1]), dtype=x.dtype, device=x.device)
-    if out.numel():
-        _PairChunks.gather(x, idx, out)(0, idx.shape[0])
-    return out
-
-
-def im2col(x: torch.Tensor, nbr: torch.Tensor, row0: int, rows: int) -> torch.Tensor:
-    """[rows, K*C]: block k of row r is x[nbr[row0 + r, k]] (zeros where -1) (Warp kernel)."""
-    kv = nbr.shape[1]
-    out = torch.empty((rows, kv * x.shape[1]), dtype=x.dtype, device=x.device)
-    if out.numel():
-        size = _word_size(x, out, largest=64)
-        src = _words(x, size)
-        dst = _words(out.view(rows * kv, x.shape[1]), size)
-        dst = dst.reshape((rows, kv * src.shape[1]))
-        device = _arrays.device_of(x)
-        threads, width = _split(src.shape[1], device)
-        with _arrays.torch_stream(device, x):
-            wp.launch(K.im2col_kernel, dim=(rows, kv, threads), inputs=[src, wp.from_torch(nbr), int(row0), width],
-                      outputs=[dst], device=device)
-    return out
-
-
-def reduce_pairs(products: torch.Tensor, pos: torch.Tensor, bias: torch.Tensor | None) -> torch.Tensor:
-    """out[o] = bias + sum_k products[pos[o, k]] in offset order, in the accumulation dtype."""
-    acc = accum_dtype(products.dtype)
-    n, c = pos.shape[0], products.shape[1]
-    out = torch.empty((n, c), dtype=acc, device=products.device)
-    if out.numel():
-        b = bias.detach().to(acc).contiguous() if bias is not None else torch.zeros(c, dtype=acc, device=out.device)
-        if products.shape[0] == 0:  # no pairs at all: a 1-row dummy keeps the launch valid
-            products = torch.zeros((1, c), dtype=products.dtype, device=products.device)
-        device = _arrays.device_of(products)
-        lanes = _lane_count(out, products, b)
-        threads, width = _split(c // lanes, device)
-        with _arrays.torch_stream(device, products):
-            wp.launch(K.reduce_pairs_kernel, dim=(n, threads),
-                      inputs=[_lanes(products, lanes), wp.from_torch(pos), _lanes(b, lanes), int(bias is not None),
-                              width], outputs=[_lanes(out, lanes)], device=device)
-    return out
-
-
-def scatter_add(acc: torch.Tensor, idx: torch.Tensor, src: torch.Tensor) -> None:
-    """acc[idx[p]] += src[p] in place; idx must be distinct (the pairs of one offset)."""
-    if src.numel():
-        _PairChunks.scatter_add(acc, idx, src.contiguous())(0, src.shape[0])
-
-
-class _PairChunks:
-    """A gather or scatter-add kernel over pairs p0 .. p0 + count - 1 of a pair list and rows
-    0 .. count - 1 of a fixed buffer, called as run(p0, count) once per chunk.
-
-    On the CPU the launch is recorded once (wp.launch(record_cmd=True)) and each call only sets
-    p0 and count: a plain wp.launch with its from_torch conversions costs ~40-90 us of host time,
-    which the cache-sized chunks of the offset loop would multiply by thousands. On CUDA each
-    call is an ordinary launch, one row per thread block, on torch's current stream.
-    """
-
-    def __init__(self, kernel, src: wp.array, idx: torch.Tensor, dst: wp.array, width_items: int,
-                 like: torch.Tensor):
-        self.kernel, self.src, self.idx, self.dst = kernel, src, wp.from_torch(idx), dst
-        self.device, self.like = _arrays.device_of(like), like
-        self.threads, self.width = _split(width_items, self.device)
-        self.cmd = None
-        if not self.device.startswith("cuda"):  # one thread block takes every row: rows = 2^31 - 1
-            self.cmd = wp.launch(kernel, dim=(1, self.threads), inputs=[src, self.idx, 0, 0, 2**31 - 1, self.width],
-                                 outputs=[dst], device=self.device, record_cmd=True)
-
-    @classmethod
-    def gather(cls, x: torch.Tensor, idx: torch.Tensor, out: torch.Tensor) -> "_PairChunks":
-        """run(p0, count): out[:count] = x[idx[p0:p0 + count]], zero rows where idx is -1."""
-        size = _word_size(x, out)
-        dst = _words(out, size)
-        return cls(K.gather_rows_kernel, _words(x, size), idx, dst, dst.shape[1], x)
-
-    @classmethod
-    def scatter_add(cls, acc: torch.Tensor, idx: torch.Tensor, src: torch.Tensor) -> "_PairChunks":
-        """run(p0, count): acc[idx[p0 + p]] += src[p] for p < count (distinct targets)."""
-        lanes = _lane_count(acc, src, largest=64)
-        return cls(K.scatter_add_kernel, _lanes(src, lanes), idx, _lanes(acc, lanes), acc.shape[1] // lanes, acc)
-
-    def __call__(self, p0: int, count: int) -> None:
-        if count <= 0:
-            return
-        if self.cmd is not None:
-            # plain ints into the recorded int32 params: no Warp type conversion per chunk
-            self.cmd.set_param_at_index_from_ctype(2, p0)
-            self.cmd.set_param_at_index_from_ctype(3, count)
-            self.cmd.launch()
-            return
-        with _arrays.torch_stream(self.device, self.like):
-            wp.launch(self.kernel, dim=(count, self.threads), inputs=[self.src, self.idx, int(p0), int(count), 1,
-                                                                      self.width],
-                      outputs=[self.dst], device=self.device)
-
-
-def _offset_matmuls(a: torch.Tensor, w: torch.Tensor, offsets: list[int]) -> torch.Tensor:
-    """Rows offsets[k]:offsets[k+1] of a times w[k], for every offset k."""
-    out = torch.empty((a.shape[0], w.shape[2]), dtype=a.dtype, device=a.device)
-    for k in range(w.shape[0]):
-        s, e = offsets[k], offsets[k + 1]
-        if e > s:
-            torch.mm(a[s:e], w[k], out=out[s:e])
-    return out
-
-
-def _offset_wgrad(a: torch.Tensor, g: torch.Tensor, offsets: list[int], cin: int, cout: int) -> torch.Tensor:
-    """dW_k = a_k^T g_k per offset, [K, Cin, Cout]; empty offsets give zeros."""
-    kv = len(offsets) - 1
-    out = torch.zeros((kv, cin, cout), dtype=a.dtype, device=a.device)
-    for k in range(kv):
-        s, e = offsets[k], offsets[k + 1]
-        if e > s:
-            torch.mm(a[s:e].t(), g[s:e], out=out[k])
-    return out
 
 
 class _Side:
@@ -255,23 +78,6 @@ class _Side:
             self.pos_fwd = pl.pos_in if inv else pl.pos_out
             self.pos_bwd = pl.pos_out if inv else pl.pos_in
         return getattr(self, name)
-
-
-def _forward_gather_mm(x, w3, bias, side):
-    w_fwd = w3.permute(1, 2, 0).contiguous()  # [K, Cin, Cout]
-    products = _offset_matmuls(gather_rows(x, side.gather_in), w_fwd, side.offsets)
-    return reduce_pairs(products, side.pos_fwd, bias).to(x.dtype)
-
-
-def _backward_gather_mm(x, w3, g, side, need_dx, need_dw):
-    dx = dw = None
-    g_pairs = gather_rows(g, side.gather_out)
-    if need_dx:
-        w_bwd = w3.permute(1, 0, 2).contiguous()  # [K, Cout, Cin]
-        dx = reduce_pairs(_offset_matmuls(g_pairs, w_bwd, side.offsets), side.pos_bwd, None).to(x.dtype)
-    if need_dw:
-        dw = _offset_wgrad(gather_rows(x, side.gather_in), g_pairs, side.offsets, x.shape[1], g.shape[1])
-    return dx, dw
 
 
 def _segments(offsets):
@@ -424,9 +230,9 @@ def _backward_im2col(x, w3, g, side, need_dx, need_dw):
     return dx, dw
 
 
-_FORWARD = {"gather_mm": _forward_gather_mm, "offset_loop": _forward_offset_loop, "im2col": _forward_im2col,
+_FORWARD = {"gather_mm": forward_gather_mm, "offset_loop": _forward_offset_loop, "im2col": _forward_im2col,
             "warp_tiles": forward_warp_tiles}
-_BACKWARD = {"gather_mm": _backward_gather_mm, "offset_loop": _backward_offset_loop, "im2col": _backward_im2col,
+_BACKWARD = {"gather_mm": backward_gather_mm, "offset_loop": _backward_offset_loop, "im2col": _backward_im2col,
              "warp_tiles": backward_warp_tiles}
 
 
