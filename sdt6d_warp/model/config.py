@@ -158,8 +158,13 @@ class ModelConfig:
     `roi_blocks` residual blocks per level); soft assignment a = sigmoid(roi_beta (h - roi_eps))
     of Eq. 5, coarse voxels with a > roi_kappa kept and their features scaled by a; the objectness
     and conditioned class heads on the lifted set I; adaptive top-K with
-    K = clamp(count(p_obj > topk_tau), topk_min, topk_max) per scene; the pose head of
-    `pose_stages` x (residual SubM block, dual-window transformer block) on I'.
+    K = clamp(count(p_obj > topk_tau), topk_min, topk_max) per scene, so K follows the scene;
+    topk_max is a memory bound, not a typical K: generated bins (4 cameras 640x512, TSDF) hold
+    27k / 55k / 71k object voxels at 10 / 25 / 40 parts at 2 mm and 199k / 243k at 25 / 40 parts
+    at 1.25 mm (benchmarks/measure_topk.py), all under the default 2^18; the pose head's SubM
+    workspace is bounded (ConvConfig) and its attention runs per window, so its memory grows
+    linearly with K. The pose head of `pose_stages` x (residual SubM block, dual-window
+    transformer block) runs on I'.
     """
 
     representation: str = "tsdf"
@@ -180,7 +185,7 @@ class ModelConfig:
     cls_hidden: int = 64
     topk_tau: float = 0.3
     topk_min: int = 256
-    topk_max: int = 32768
+    topk_max: int = 262144
     pose_channels: int = 64
     pose_stages: int = 2
     attn_heads: int = 4

@@ -6,6 +6,7 @@ The training loop calls `assign` before the forward pass (the GT object voxels i
   roi_recall     fraction of GT object voxels whose coarse parent the RoI head kept
   roi_drop       fraction of background voxels the RoI head dropped
   topk_recall    fraction of GT object voxels of I that top-K kept on its own (forced ones aside)
+  topk_over_max  voxels of the batch above topk_tau that the topk_max bound left out
   n_input, n_coarse, n_lifted, n_selected   voxel counts per stage (batch totals)
 """
 from __future__ import annotations
@@ -86,6 +87,11 @@ class SDT6DCriterion:
         own_mask[own] = True
         fg_i = inst_i >= 0
         stats["topk_recall"] = (own_mask & fg_i).sum() / fg_i.sum().clamp(min=1)
+        # voxels above topk_tau that the topk_max bound left out (0 unless a scene passes it)
+        scene_of = x.indices[out.lifted_index, 0].long()
+        above = torch.bincount(scene_of, weights=(torch.sigmoid(out.obj_logits.detach().float()) > c.topk_tau).float(),
+                               minlength=x.batch_size)
+        stats["topk_over_max"] = (above - c.topk_max).clamp(min=0).sum()
         stats["n_lifted"] = torch.tensor(len(out.lifted_index))
         stats["n_selected"] = torch.tensor(len(out.selected))
         return terms, stats
