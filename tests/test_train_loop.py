@@ -197,3 +197,26 @@ def test_non_finite_loss_stops_naming_term_step_and_scenes(tmp_path, monkeypatch
     params = dict(t.model.named_parameters())  # (BatchNorm statistics move in any training forward)
     assert all(torch.equal(state["model"][n], p.detach()) for n, p in params.items())  # no update from the bad step
     assert all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point())
+
+
+def test_non_finite_gradient_stops_before_the_update_naming_the_parameter(tmp_path):
+    # finite losses, but one weight's gradient turns NaN at the third step: the step must not
+    # write NaN weights (fp32 has no GradScaler to skip it), and no checkpoint may hold them
+    t = trainer(tmp_path, "train.epochs=2", "train.steps_per_epoch=2", "data.train_scenes=3", "data.val_scenes=0",
+                "train.checkpoint_every=1", "train.roi_warmup_epochs=0")
+    name, param = next((n, p) for n, p in t.model.named_parameters() if n.startswith("pose."))
+    seen = []
+
+    def poison(grad):
+        seen.append(1)
+        return grad * float("nan") if len(seen) == 3 else grad
+
+    param.register_hook(poison)
+    with pytest.raises(NonFiniteLoss) as info:
+        t.fit()
+    message = str(info.value)
+    assert "gradient is non-finite at step 2" in message and f"'{name}'" in message, message
+    assert torch.isfinite(param).all()  # the bad step did not update
+    state = torch.load(tmp_path / "last.pt", weights_only=True)
+    assert state["global_step"] == 2
+    assert all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point())

@@ -8,7 +8,10 @@ device. The Trainer then
     differ in size per rank, so nothing else is exchanged inside a step; unused parameters, such
     as the pose head's during the RoI warm-up, are allowed);
   - gives rank r the scenes order[r::world_size] of each epoch's order (a DistributedSampler by
-    hand, so the order stays the seeded one and resume stays exact);
+    hand, so the order stays the seeded one and resume stays exact); an epoch is one pass over
+    the same scenes on any number of ranks (steps_per_rank);
+  - decides together whether a step failed (first_failure: a non-finite loss on one rank stops
+    every rank with that rank's message, instead of leaving the others in the all-reduce);
   - logs, draws the progress bar and writes checkpoints on rank 0 only, in the single-GPU format
     (the unwrapped module's state), so either kind of run resumes the other;
   - validates on a shard per rank and gathers the per-scene detections to rank 0, which scores
@@ -82,6 +85,28 @@ def broadcast_from_main(obj, ctx: DistributedContext):
     box = [obj]
     dist.broadcast_object_list(box, src=0)
     return box[0]
+
+
+def first_failure(message: str | None, ctx: DistributedContext, device: torch.device) -> str | None:
+    """The same answer on every rank: None when no rank failed, else the message of the lowest
+    failing rank. Every rank must call it at the same point of every step: one all-reduced flag
+    (a rank that stopped alone would leave the others waiting in the next collective until its
+    timeout); the messages are gathered only when some rank failed."""
+    if not ctx.enabled:
+        return message
+    flag = torch.tensor([0 if message is None else 1], dtype=torch.int32, device=device)
+    dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+    if int(flag.item()) == 0:
+        return None
+    messages = [None] * ctx.world_size
+    dist.all_gather_object(messages, message)
+    return next((f"rank {r}: {m}" for r, m in enumerate(messages) if m is not None), None)
+
+
+def steps_per_rank(scenes_per_epoch: int, batch_size: int, world_size: int) -> int:
+    """Steps of one epoch on each rank: an epoch is one pass over `scenes_per_epoch` scenes on any
+    number of ranks, so a config means the same data on 1 and N GPUs."""
+    return max(scenes_per_epoch // (batch_size * world_size), 1)
 
 
 def cleanup() -> None:

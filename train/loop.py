@@ -16,7 +16,9 @@ checkpoint at step s computes the same losses after s as the uninterrupted run, 
 checkpoint records where it stood.
 
 A loss term that is NaN or infinite stops the run (NonFiniteLoss) naming the term, the step and
-the scenes of the batch; the last checkpoint written stays the last good one. Rank, sampler and
+the scenes of the batch, on every rank at once under data parallelism; so do non-finite gradients
+(outside fp16, whose GradScaler skips such steps), and no checkpoint is ever written with a
+non-finite weight: the last checkpoint written stays the last good one. Rank, sampler and
 logging decisions sit in this class alone (is_main, the order of an epoch), so data-parallel
 training can wrap it without rework.
 """
@@ -38,12 +40,23 @@ from sdt6d_warp.model.sdt6d import SDT6D
 
 from . import checkpoint as ckpt
 from .config import ExperimentConfig, autocast_settings, dump_config
-from .distributed import DistributedContext, broadcast_from_main, gather_to_main, shard
+from .distributed import (DistributedContext, broadcast_from_main, first_failure, gather_to_main, shard,
+                          steps_per_rank)
 from .data import Batcher, BopScenes, SyntheticScenes, collate_scenes, environment_workers, part_library
 
 
 class NonFiniteLoss(RuntimeError):
-    """A loss term became NaN or infinite."""
+    """A loss term, a gradient or a weight became NaN or infinite."""
+
+
+def first_non_finite(model: torch.nn.Module, grad: bool = False) -> str | None:
+    """The name of the first parameter (or of its gradient) holding NaN or inf, else None."""
+    named = [(n, p.grad if grad else p) for n, p in model.named_parameters()]
+    named = [(n, t) for n, t in named if t is not None]
+    if not named:
+        return None
+    finite = torch.stack([torch.isfinite(t).all() for _, t in named]).tolist()  # one host read
+    return next((n for (n, _), ok in zip(named, finite) if not ok), None)
 
 
 def build_objects(config: ExperimentConfig, split: str | None = None) -> tuple[ObjectSet, object]:
@@ -148,7 +161,9 @@ class Trainer:
         library = self.model_source if config.data.source == "synthetic" else None
         self.train_set, self.val_set = build_datasets(config, self.objects, str(self.device), library)
         self.batcher = Batcher(config.model, config.data, self.device, tc.seed)
-        self.steps_per_epoch = tc.steps_per_epoch or max(len(self.train_set) // tc.batch_size, 1)
+        # steps_per_epoch counts single-process steps: N ranks share one epoch's scenes
+        scenes_per_epoch = (tc.steps_per_epoch or max(len(self.train_set) // tc.batch_size, 1)) * tc.batch_size
+        self.steps_per_epoch = steps_per_rank(scenes_per_epoch, tc.batch_size, self.dist.world_size)
         self.total_steps = tc.epochs * self.steps_per_epoch
         self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=tc.lr, betas=tuple(tc.betas),
                                            weight_decay=tc.weight_decay)
@@ -184,6 +199,9 @@ class Trainer:
     def save(self, name: str = "last.pt") -> Path:
         path = self.out_dir / name
         if self.is_main:
+            bad = first_non_finite(self.model)
+            if bad is not None:  # the step checks make this unreachable; a checkpoint must never hold it
+                raise NonFiniteLoss(f"weight '{bad}' is non-finite at step {self.global_step}; {path} not written")
             ckpt.save_checkpoint(path, self.state())
         return path
 
@@ -229,15 +247,26 @@ class Trainer:
             out = self.net(batch.x, force_keep=force, stages=stage)
         terms, stats = self.criterion(batch.x, out, batch.gt, instance, gen)
         values = torch.stack([v.detach().float() for v in terms.values()]).tolist()  # one host read per step
-        for name, value in zip(terms, values):
-            if not math.isfinite(value):
-                raise NonFiniteLoss(f"loss term '{name}' is {value} at step {self.global_step} (epoch {epoch}); "
-                                    f"scenes of the batch: {', '.join(batch.keys)}")
+        failure = next((f"loss term '{name}' is {value} at step {self.global_step} (epoch {epoch}); "
+                        f"scenes of the batch: {', '.join(batch.keys)}"
+                        for name, value in zip(terms, values) if not math.isfinite(value)), None)
+        failure = first_failure(failure, self.dist, self.device)  # every rank stops, or none
+        if failure is not None:
+            raise NonFiniteLoss(failure)
         loss = total_loss(terms, self.config.targets.loss_weights)
         self.optimizer.zero_grad(set_to_none=True)
         self.scaler.scale(loss).backward()
         self.scaler.unscale_(self.optimizer)
-        torch.nn.utils.clip_grad_norm_(self.model.parameters(), tc.grad_clip)
+        params = [p for p in self.model.parameters() if p.grad is not None]
+        grad_norm = torch.nn.utils.get_total_norm([p.grad for p in params])
+        # fp16's GradScaler skips a step with non-finite gradients and lowers its scale; in fp32 and
+        # bf16 such a step would write NaN weights: stop before clipping spreads the NaN to every
+        # gradient (they are all-reduced, so every rank sees the same norm and stops together)
+        if not self.scaler.is_enabled() and not math.isfinite(float(grad_norm)):
+            raise NonFiniteLoss(f"gradient is non-finite at step {self.global_step} (epoch {epoch}), first in "
+                                f"'{first_non_finite(self.model, grad=True)}'; scenes of the batch: "
+                                f"{', '.join(batch.keys)}")
+        torch.nn.utils.clip_grads_with_norm_(params, tc.grad_clip, grad_norm)
         self.scaler.step(self.optimizer)
         self.scaler.update()
         self.scheduler.step()
