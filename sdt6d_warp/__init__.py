@@ -8,6 +8,9 @@ Modules, each importable on its own and without a GPU:
   cluster   DBSCAN on votes;  icp  batched ICP refinement
   data      BOP-format loading and the synthetic multi-view bin-scene generator
   metrics   BOP pose-detection metrics and the ADD(-S) family
+  fuse      one multi-view sample fused to points, and the PLY / NPZ point files
+  demo      the whole job on held-out synthetic bins (sdt6d demo)
+  commands  the `sdt6d` command line: one module per command, one error convention
 The Warp kernels behind them live in sdt6d_warp.kernels (kernels/ in the repository).
 """
 __version__ = "0.1.0"

@@ -1,6 +1,7 @@
 """`sdt6d demo`: the whole job on held-out synthetic bins, from nothing to printed AP and a picture.
 
-  sdt6d demo [--out DIR] [--device cpu|cuda:0] [--scenes N] [--checkpoint FILE]
+  run_demo(DemoOptions(out=DIR, device="cpu", scenes=N, checkpoint=FILE))   (the command's
+  arguments and their checks: sdt6d_warp/commands/demo.py)
 
 1. Model: --checkpoint FILE, else the small checkpoint shipped in sdt6d_warp/pretrained/
    (PRETRAINED: a weights-only file of train.checkpoint.export_model). Where none ships, the demo
@@ -24,11 +25,9 @@ first run also compiles Warp's kernels (cached for later runs under $WARP_CACHE_
 """
 from __future__ import annotations
 
-import argparse
 import shutil
-import sys
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -42,29 +41,23 @@ class DemoError(Exception):
     """A mistake in the arguments or the inputs, reported in one line (exit status 2)."""
 
 
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--out", type=Path, default=Path("demo_out"), help="output folder (default demo_out)")
-    parser.add_argument("--device", default="cpu", help="cpu or cuda:N (default cpu)")
-    parser.add_argument("--scenes", type=int, default=4, help="held-out scenes to generate and score (default 4)")
-    parser.add_argument("--checkpoint", type=Path, default=None,
-                        help=f"model file (default: the shipped {PRETRAINED.name}, else a stand-in trained here)")
-    parser.add_argument("--seed", type=int, default=DEFAULT_SEED,
-                        help=f"seed of the held-out scenes (default {DEFAULT_SEED})")
-    parser.add_argument("--show", type=int, default=0, help="which scene overlay.png and fused.ply show (default 0)")
-    parser.add_argument("--min-score", type=float, default=0.3,
-                        help="estimates drawn in the pictures score at least this (all are scored; default 0.3)")
-    parser.add_argument("--image-size", type=int, nargs=2, metavar=("W", "H"), default=None,
-                        help="camera image size instead of the checkpoint config's")
-    parser.add_argument("--fallback-config", default="cpu-small.yaml",
-                        help="config the stand-in trains when no checkpoint is there (default cpu-small.yaml)")
-    parser.add_argument("--stand-in", action="store_true",
-                        help="train a stand-in (--fallback-config) even where a checkpoint ships, to see training run")
-    parser.add_argument("--train-seconds", type=float, default=180.0,
-                        help="time limit of the stand-in's training (default 180)")
-    parser.add_argument("--cpu-threads", type=int, default=1,
-                        help="torch threads on the CPU (default 1: the sparse layers gain little from more, and "
-                             "spinning threads slow shared cores)")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+@dataclass
+class DemoOptions:
+    """What the demo runs, as the `sdt6d demo` options name it (the command checks them)."""
+
+    out: Path = Path("demo_out")
+    device: str = "cpu"
+    scenes: int = 4
+    checkpoint: Path | None = None  # None: the shipped PRETRAINED, else a stand-in trained here
+    seed: int = DEFAULT_SEED
+    show: int = 0  # which scene overlay.png and fused.ply show
+    min_score: float = 0.3  # estimates drawn in the pictures score at least this (all are scored)
+    image_size: tuple | None = None  # camera (W, H) instead of the checkpoint config's
+    fallback_config: str = "cpu-small.yaml"
+    stand_in: bool = False  # train a stand-in even where a checkpoint ships
+    train_seconds: float = 180.0
+    cpu_threads: int = 1
+    no_progress: bool = False
 
 
 # ---------------------------------------------------------------------------------------------
@@ -178,7 +171,7 @@ def _palette(n: int) -> np.ndarray:
 def write_fused_ply(path: Path, scene_points: np.ndarray, drawn: list, obj_ids, correct) -> None:
     """The scene's surface points (grey, lighter higher up) and each drawn estimate's model points
     in its own colour; properties instance (-1: scene), obj_id (0: scene), correct (1 / 0)."""
-    from .fuse_cli import write_point_file
+    from .fuse import write_point_file
 
     scene_points = np.asarray(scene_points, np.float32).reshape(-1, 3)
     z = scene_points[:, 2]
@@ -244,32 +237,14 @@ def _drawing_points(dataset, obj_ids, count: int = 4000) -> dict:
 # ---------------------------------------------------------------------------------------------
 # the command
 # ---------------------------------------------------------------------------------------------
-def _check(args) -> str:
-    from .train.cli import UsageError, check_device
-
-    if args.scenes < 1:
-        raise DemoError(f"--scenes must be at least 1, got {args.scenes}")
-    if not 0 <= args.show < args.scenes:
-        raise DemoError(f"--show must be a scene index in 0..{args.scenes - 1}, got {args.show}")
-    if args.image_size is not None and min(args.image_size) < 16:
-        raise DemoError(f"--image-size must be at least 16 x 16 pixels, got {args.image_size}")
-    if not args.train_seconds > 0 or args.cpu_threads < 1:
-        raise DemoError("--train-seconds must be positive and --cpu-threads at least 1")
-    try:
-        return check_device(args.device)
-    except UsageError as exc:
-        raise DemoError(str(exc)) from None
+def run_demo(options: DemoOptions) -> int:
+    """The whole job of the module docstring; returns the exit status (0). DemoError names what
+    only the job can judge: a checkpoint trained on other data, a seed it trained on, a dataset
+    folder the demo did not write."""
+    return _run(options)
 
 
-def run(args: argparse.Namespace) -> int:
-    try:
-        return _run(args)
-    except DemoError as exc:
-        print(f"sdt6d demo: {exc}", file=sys.stderr)
-        return 2
-
-
-def _run(args: argparse.Namespace) -> int:
+def _run(args: DemoOptions) -> int:
     import torch
     from tqdm import tqdm
 
@@ -282,13 +257,11 @@ def _run(args: argparse.Namespace) -> int:
     from .train.loop import build_objects
     from .train.predict import Predictor
 
-    device = _check(args)
+    device = args.device
     if device == "cpu":
         torch.set_num_threads(args.cpu_threads)
     progress = not args.no_progress
     out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise DemoError(f"--out {out}: exists and is not a folder")
     out.mkdir(parents=True, exist_ok=True)
     times = {}
     began = time.perf_counter()

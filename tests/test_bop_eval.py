@@ -8,7 +8,7 @@ import shutil
 import numpy as np
 import pytest
 
-from sdt6d_warp import cli
+from sdt6d_warp.commands import main
 from sdt6d_warp.data.pile import BinSpec
 from sdt6d_warp.data.synth import CameraRig, SceneGenerator, write_bop_dataset
 from sdt6d_warp.metrics.bop_ap import BOP24_ERROR_TYPES
@@ -48,7 +48,7 @@ def _write_csv(path, rows):
 
 
 def _eval(root, csv, out, *extra):
-    rc = cli.main(["eval-bop", "--dataset", str(root), "--results", str(csv), "--split", "train", "--out", str(out),
+    rc = main(["eval-bop", "--dataset", str(root), "--results", str(csv), "--split", "train", "--out", str(out),
                    "--device", "cpu", *extra])
     assert rc == 0 and out.is_file()
     return json.loads(out.read_text())
@@ -142,18 +142,18 @@ def test_empty_results_score_zero(dataset, tmp_path):
             assert scores[key] == 0.0, (name, key)
 
 
-def test_malformed_results_name_the_file(dataset, tmp_path):
+def test_malformed_results_name_the_file(dataset, tmp_path, capsys):
+    def refused(*argv):
+        assert main(["eval-bop", "--dataset", str(dataset), *map(str, argv)]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("sdt6d eval: "), err
+        return err[0]
+
     bad = tmp_path / "broken_results.csv"
     bad.write_text("scene_id,im_id,obj_id,score,R,t,time\n0,0,1,1.0,1 0 0 0 1 0 0 0 1,0 0 500\n")
-    with pytest.raises(SystemExit) as e:
-        cli.main(["eval-bop", "--dataset", str(dataset), "--results", str(bad), "--split", "train",
-                  "--out", str(tmp_path / "s.json")])
-    assert str(bad) in str(e.value) and "7 comma-separated fields" in str(e.value)
+    line = refused("--results", bad, "--split", "train", "--out", tmp_path / "s.json")
+    assert str(bad) in line and "7 comma-separated fields" in line
     assert not (tmp_path / "s.json").exists()
-    with pytest.raises(SystemExit) as e:
-        cli.main(["eval-bop", "--dataset", str(dataset), "--results", str(tmp_path / "missing.csv"), "--split", "train"])
-    assert "missing.csv" in str(e.value)
+    assert "missing.csv" in refused("--results", tmp_path / "missing.csv", "--split", "train")
     (tmp_path / "fine.csv").write_text("")
-    with pytest.raises(SystemExit) as e:
-        cli.main(["eval-bop", "--dataset", str(dataset), "--results", str(tmp_path / "fine.csv"), "--split", "no_such_split"])
-    assert "no_such_split" in str(e.value)
+    assert "no_such_split" in refused("--results", tmp_path / "fine.csv", "--split", "no_such_split")

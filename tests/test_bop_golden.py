@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from sdt6d_warp import cli
+from sdt6d_warp.commands import main
 from sdt6d_warp.metrics.bop_eval import bop24_inputs, open_for_scoring
 from sdt6d_warp.metrics.pose_error import mspd_batch, mssd_batch
 from sdt6d_warp.metrics.results_io import read_bop_results
@@ -23,7 +23,7 @@ TOL = 1e-6
 
 def test_final_scores_match_the_toolkit(tmp_path):
     out = tmp_path / "scores.json"
-    rc = cli.main(["eval-bop", "--dataset", str(DATASET), "--results", str(RESULTS), "--split", "test",
+    rc = main(["eval-bop", "--dataset", str(DATASET), "--results", str(RESULTS), "--split", "test",
                    "--out", str(out), "--device", "cpu"])
     assert rc == 0
     ours = json.loads(out.read_text())

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from sdt6d_warp.cli import main
+from sdt6d_warp.commands import main
 
 OUTPUTS = ("results.csv", "scores.json", "overlay.png", "fused.ply")
 SMALL = ["--scenes", "2", "--image-size", "128", "104", "--fallback-config", "tiny.yaml", "--no-progress"]

@@ -6,7 +6,7 @@ import json
 import numpy as np
 import pytest
 
-from sdt6d_warp.cli import main
+from sdt6d_warp.commands import main
 
 VOXEL = 0.004
 

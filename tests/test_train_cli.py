@@ -10,7 +10,7 @@ import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-from sdt6d_warp.cli import main
+from sdt6d_warp.commands import main
 from sdt6d_warp.data.parts import PartLibrary
 from sdt6d_warp.data.synth import CameraRig, SceneGenerator, write_bop_dataset
 from sdt6d_warp.metrics.results_io import read_bop_results
@@ -210,4 +210,4 @@ def test_an_override_error_names_the_override(tmp_path):
     with pytest.raises(ConfigError) as info:
         load_config("tiny.yaml", ["train.epochs=many"])
     assert "--set train.epochs=many" in str(info.value) and "epochs" in str(info.value)
-    assert load_config("tiny.yaml", ["train.epochs=5", "data.parts=[hex_nut]"]).train.epochs == 5
+    assert load_config("tiny.yaml", ["train.epochs=5", "data.parts=[hex_nut]", "model.num_classes=1"]).train.epochs == 5

@@ -60,7 +60,7 @@ def test_scenes_models_and_add_family(tmp_path):
 def test_eval_command_scores_an_mvycb_csv(tmp_path, capsys):
     import json
 
-    from sdt6d_warp.cli import main
+    from sdt6d_warp.commands import main
     from sdt6d_warp.data.mvycb import MvYcbDataset
     from sdt6d_warp.metrics.results_io import PoseEstimate, write_bop_results
 
@@ -86,7 +86,7 @@ def test_eval_command_scores_an_mvycb_csv(tmp_path, capsys):
 
 def test_train_predict_eval_on_an_mvycb_folder(tmp_path):
     # the whole path on MV-YCB: train a few steps, predict the CSV, score the ADD(-S) family
-    from sdt6d_warp.cli import main
+    from sdt6d_warp.commands import main
     from sdt6d_warp.metrics.results_io import read_bop_results
 
     root = tmp_path / "symmovcam"

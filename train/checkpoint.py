@@ -86,15 +86,80 @@ def save_checkpoint(path: str | Path, payload: dict) -> None:
         os.close(dir_fd)
 
 
+# the first bytes of what torch.save writes: a zip archive (torch >= 1.6) or the legacy pickle
+_TORCH_FILE_MAGIC = (b"PK\x03\x04", b"\x80\x02", b"\x80\x03", b"\x80\x04", b"\x80\x05")
+
+# what a checkpoint must hold: to build and load the model, and to resume a run exactly
+MODEL_KEYS = ("model", "config")
+RESUME_KEYS = ("model", "optimizer", "scheduler", "scaler", "rng", "epoch", "step_in_epoch", "global_step", "best",
+               "history", "config")
+
+
+def _unreadable_reason(exc: Exception) -> str:
+    """One short clause on why torch.load failed; never torch's advice to load the file unsafely
+    (a file that needs it is not one of this project's checkpoints, which hold tensors only)."""
+    import pickle
+
+    if isinstance(exc, pickle.UnpicklingError):
+        return "it holds objects other than tensors, numbers and strings, so it is no checkpoint of this project"
+    text = " ".join(str(exc).split())
+    first = text.split(". ")[0]
+    return f"damaged or truncated ({first[:160]})" if "zip archive" in text else f"{type(exc).__name__}: {first[:160]}"
+
+
 def load_checkpoint(path: str | Path, map_location: Any = "cpu") -> dict:
+    """The checkpoint's dict, loaded with weights_only=True; a missing file raises
+    FileNotFoundError, anything else that is not a checkpoint dict CheckpointError in one line."""
+    import warnings
+
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path}: no such file")
+    with open(path, "rb") as f:
+        head = f.read(4)
+    if not head.startswith(_TORCH_FILE_MAGIC):
+        raise CheckpointError(f"checkpoint {path}: cannot be read (not a file torch.save wrote: it starts with {head!r})")
     try:
-        return torch.load(path, map_location=map_location, weights_only=True)
+        with warnings.catch_warnings():  # torch warns about pickle protocols on stderr; the error says enough
+            warnings.simplefilter("ignore")
+            state = torch.load(path, map_location=map_location, weights_only=True)
     except Exception as exc:  # noqa: BLE001 - a damaged or foreign file: say which, in one line
-        reason = " ".join(f"{type(exc).__name__}: {exc}".split())
-        raise CheckpointError(f"checkpoint {path}: cannot be read ({reason})") from None
+        raise CheckpointError(f"checkpoint {path}: cannot be read ({_unreadable_reason(exc)})") from None
+    if not isinstance(state, dict):
+        raise CheckpointError(f"checkpoint {path}: holds a {type(state).__name__}, not the dict of an sdt6d "
+                              f"checkpoint (keys {', '.join(MODEL_KEYS)}, ...)")
+    return state
+
+
+def require_keys(state: dict, keys: tuple, path: str | Path, purpose: str) -> None:
+    """CheckpointError naming the keys of `keys` that `state` lacks (for `purpose`)."""
+    missing = [k for k in keys if k not in state]
+    if missing:
+        raise CheckpointError(f"checkpoint {path}: no {', '.join(repr(k) for k in missing)} entr"
+                              f"{'y' if len(missing) == 1 else 'ies'}, needed {purpose}"
+                              + (" (not an sdt6d checkpoint)" if "config" in missing else ""))
+
+
+def _listed(names: list, limit: int = 4) -> str:
+    shown = ", ".join(names[:limit])
+    return shown + (f" and {len(names) - limit} more" if len(names) > limit else "")
+
+
+def check_model_state(model_state, reference: dict, path: str | Path) -> None:
+    """CheckpointError naming the missing, unexpected and wrongly shaped entries of a model state
+    against the state dict the config's network has."""
+    if not isinstance(model_state, dict) or not all(isinstance(v, torch.Tensor) for v in model_state.values()):
+        raise CheckpointError(f"checkpoint {path}: its 'model' entry is not a state dict of tensors")
+    missing = [k for k in reference if k not in model_state]
+    unexpected = [k for k in model_state if k not in reference]
+    shapes = [f"{k} {tuple(model_state[k].shape)} vs {tuple(v.shape)}" for k, v in reference.items()
+              if k in model_state and tuple(model_state[k].shape) != tuple(v.shape)]
+    problems = [f"{len(names)} {what}: {_listed(names)}" for what, names in
+                (("missing weights", missing), ("unexpected weights", unexpected),
+                 ("weights of another shape (checkpoint vs config)", shapes)) if names]
+    if problems:
+        raise CheckpointError(f"checkpoint {path}: its weights do not fit the network of its own config; "
+                              + "; ".join(problems))
 
 
 # fields that may differ between a checkpoint and the run that resumes it (they do not change
@@ -106,12 +171,29 @@ RESUMABLE_CHANGES = ("train.epochs", "train.validate_every", "train.checkpoint_e
 def check_config(checkpoint: dict, config: ExperimentConfig, path: str | Path, allow: tuple = ()) -> ExperimentConfig:
     """The checkpoint's config; raises CheckpointMismatch naming every differing field (except
     those starting with a name in `allow`)."""
+    require_keys(checkpoint, ("config",), path, "to compare configs")
     saved = config_from_mapping(checkpoint["config"], f"{path}: config")
     diff = [d for d in differences(saved, config) if not any(d.startswith(a) for a in allow)]
     if diff:
         raise CheckpointMismatch(f"checkpoint {path} was written with another config; differing fields: "
                                  + "; ".join(diff))
     return saved
+
+
+def checkpoint_config(path: str | Path) -> ExperimentConfig:
+    """The config a checkpoint (a training checkpoint or an export) was written with."""
+    state = load_checkpoint(path)
+    require_keys(state, ("config",), path, "to read its config")
+    return config_from_mapping(state["config"], f"{path}: config")
+
+
+def load_resumable(path: str | Path, config: ExperimentConfig) -> dict:
+    """A training checkpoint that `config` may resume (RESUME_KEYS present, the config the same up
+    to RESUMABLE_CHANGES); an exported model (export_model) has no optimizer state to resume."""
+    state = load_checkpoint(path)
+    require_keys(state, RESUME_KEYS, path, "to resume a run (an exported model cannot be resumed)")
+    check_config(state, config, path, allow=RESUMABLE_CHANGES)
+    return state
 
 
 def export_model(checkpoint: dict, path: str | Path, half: bool = True, extra: dict | None = None) -> None:
@@ -137,10 +219,9 @@ def load_model(path: str | Path, device: Any = "cpu"):
     from sdt6d_warp.model.sdt6d import SDT6D
 
     state = load_checkpoint(path)
-    missing = [k for k in ("model", "config") if k not in state]
-    if missing:
-        raise CheckpointError(f"checkpoint {path}: no {' or '.join(missing)} entry (not an sdt6d checkpoint)")
+    require_keys(state, MODEL_KEYS, path, "to build the model")
     config = config_from_mapping(state["config"], f"{path}: config")
     model = SDT6D(config.model)
+    check_model_state(state["model"], model.state_dict(), path)
     model.load_state_dict(model_state_float32(state["model"]))
     return model.to(device).eval(), config, int(state.get("global_step", 0))

@@ -20,6 +20,7 @@ from typing import Any
 
 import yaml
 
+from sdt6d_warp.data.parts import PART_NAMES
 from sdt6d_warp.model.config import (ConfigError, DecodeConfig, ModelConfig, TargetConfig, from_dict, to_dict)
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
@@ -80,6 +81,14 @@ class DataConfig:
 
     def __post_init__(self):
         _check(self.source in SOURCES, f"source must be one of {list(SOURCES)}, got {self.source!r}")
+        if self.parts is not None:
+            unknown = [p for p in self.parts if p not in PART_NAMES]
+            _check(not unknown, f"parts: unknown part name(s) {unknown}; known: {list(PART_NAMES)}")
+            _check(len(self.parts) >= 1 and len(set(self.parts)) == len(self.parts),
+                   f"parts must name at least one part, each once, got {self.parts}")
+        if self.obj_ids is not None:
+            _check(len(self.obj_ids) >= 1 and len(set(self.obj_ids)) == len(self.obj_ids),
+                   f"obj_ids must list at least one object id, each once, got {self.obj_ids}")
         _check(len(self.num_objects) == 2 and 1 <= self.num_objects[0] <= self.num_objects[1],
                f"num_objects must be [min, max] with 1 <= min <= max, got {list(self.num_objects)}")
         _check(self.cameras >= 1, f"cameras must be >= 1, got {self.cameras}")
@@ -157,6 +166,27 @@ class ExperimentConfig:
     decode: DecodeConfig = field(default_factory=DecodeConfig)
     data: DataConfig = field(default_factory=DataConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+
+    def __post_init__(self):
+        # the class head has one channel per object the data names; a mismatch would fail deep in
+        # the loss (or silently leave channels untrained), so it is refused here
+        known = self.known_object_count()
+        _check(known is None or self.model.num_classes == known,
+               f"model.num_classes is {self.model.num_classes} but the data names {known} objects "
+               f"({self._object_source()}); they must agree")
+
+    def known_object_count(self) -> int | None:
+        """How many objects the data section names (None: only the dataset on disk knows)."""
+        d = self.data
+        if d.source == "synthetic":
+            return len(d.parts) if d.parts is not None else len(PART_NAMES)
+        return len(d.obj_ids) if d.obj_ids is not None else None
+
+    def _object_source(self) -> str:
+        d = self.data
+        if d.source == "synthetic":
+            return f"data.parts {d.parts}" if d.parts is not None else f"all {len(PART_NAMES)} parts (data.parts null)"
+        return f"data.obj_ids {d.obj_ids}"
 
     def to_dict(self) -> dict:
         return to_dict(self)

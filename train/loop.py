@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from sdt6d_warp._io import atomic_write_text
 from sdt6d_warp.model.criterion import SDT6DCriterion
 from sdt6d_warp.model.losses import total_loss
 from sdt6d_warp.model.objects import ObjectSet
@@ -168,7 +169,7 @@ class Trainer:
             self.writer = SummaryWriter(str(self.out_dir / "tb"))
         if self.is_main:
             self.out_dir.mkdir(parents=True, exist_ok=True)
-            (self.out_dir / "config.yaml").write_text(dump_config(config))
+            atomic_write_text(self.out_dir / "config.yaml", dump_config(config))
 
     # ------------------------------------------------------------------------------------------
     # state
@@ -188,8 +189,7 @@ class Trainer:
         return path
 
     def _restore(self, path) -> None:
-        state = ckpt.load_checkpoint(path)  # on the CPU: load_state_dict moves tensors to the model's device
-        ckpt.check_config(state, self.config, path, allow=ckpt.RESUMABLE_CHANGES)
+        state = ckpt.load_resumable(path, self.config)  # on the CPU: load_state_dict moves tensors to the device
         self.model.load_state_dict(state["model"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])

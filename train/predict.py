@@ -4,7 +4,9 @@
 votes (DBSCAN, per-cluster aggregation) and refines every instance with one batched ICP call
 (model.decode). `predict_dataset` walks a BOP split's multi-view groups and writes the results
 CSV in the reference view's frame with the time per group (BOP's `time` column: fusion, network,
-decoding and ICP of that group). `evaluate_scenes` scores in-memory scenes (validation during
+decoding and ICP of that group). Nothing is lost when a group cannot be read or predicted: the
+estimates of the groups before it go to `<out stem>.partial.csv` (PARTIAL_SUFFIX) and
+PredictionStopped names the group. `evaluate_scenes` scores in-memory scenes (validation during
 training) with the BOP24 metrics and adds the RoI recall of the ground-truth object voxels.
 """
 from __future__ import annotations
@@ -24,6 +26,42 @@ from sdt6d_warp.model.sdt6d import SDT6D
 
 from .config import ExperimentConfig, autocast_settings
 from .data import Batcher, TrainScene
+
+PARTIAL_SUFFIX = ".partial.csv"
+
+
+def partial_path(out_csv: str | Path) -> Path:
+    """Where predict_dataset keeps the estimates of an interrupted run: results.csv -> results.partial.csv."""
+    out_csv = Path(out_csv)
+    return out_csv.with_name(out_csv.stem + PARTIAL_SUFFIX)
+
+
+class PredictionStopped(RuntimeError):
+    """predict_dataset stopped at one group (the cause is chained); `partial` holds the estimates
+    of the `done` groups before it (None when no group was done)."""
+
+    def __init__(self, message: str, partial: Path | None, done: int):
+        super().__init__(message)
+        self.partial, self.done = partial, done
+
+
+def group_name(dataset, index: int) -> str:
+    """'group 3 (scene 2: cam0/0, cam1/0)' for a reader's group, else 'group 3'."""
+    groups = getattr(getattr(dataset, "dataset", None), "groups", None)
+    if not groups:
+        return f"group {index}"
+    scene_id, views = groups[index]
+    images = ", ".join(f"{sensor or 'depth'}/{im}" for sensor, im in views)
+    return f"group {index} (scene {scene_id}: {images})"
+
+
+def map_objects(detections: dict, obj_id_map: dict) -> dict:
+    """Detections with obj_ids renamed by `obj_id_map` {model id: output id}; those of ids the map
+    lacks are left out (objects the output's dataset does not have)."""
+    ids = np.asarray(detections["obj_ids"]).reshape(-1)
+    keep = np.array([int(o) in obj_id_map for o in ids], bool)
+    return {"obj_ids": np.array([obj_id_map[int(o)] for o in ids[keep]], np.int64),
+            "scores": np.asarray(detections["scores"])[keep], "poses": np.asarray(detections["poses"])[keep]}
 
 
 class Predictor:
@@ -110,14 +148,40 @@ class Predictor:
         return assign_voxels(batch.x, batch.gt, self.objects,
                              self.config.targets.object_distance_for(self.config.model.voxel_size))
 
-    def predict_dataset(self, dataset, out_csv: str | Path, progress: bool = True) -> int:
-        """Write the BOP results CSV of every group of a BopScenes dataset; returns the count."""
+    def predict_dataset(self, dataset, out_csv: str | Path, progress: bool = True, obj_id_map: dict | None = None) -> int:
+        """Write the BOP results CSV of every group of a BopScenes dataset; returns the count.
+
+        obj_id_map {model obj_id: dataset obj_id}: the ids written (estimates of model objects it
+        lacks are left out); None writes the model's ids. When a group fails (an unreadable file,
+        or any error), the estimates so far are written to partial_path(out_csv) and
+        PredictionStopped names the group; an interrupt keeps them the same way."""
         from tqdm import tqdm
 
-        estimates = []
-        for i in tqdm(range(len(dataset)), desc="predict", unit="group", disable=not progress):
-            scene = dataset[i]
-            per_scene, seconds, _ = self.detect([scene])
-            estimates += detections_to_estimates([scene.sample], per_scene, [seconds])
+        estimates, done = [], 0
+        try:
+            for i in tqdm(range(len(dataset)), desc="predict", unit="group", disable=not progress):
+                scene = dataset[i]
+                per_scene, seconds, _ = self.detect([scene])
+                if obj_id_map is not None:
+                    per_scene = [map_objects(d, obj_id_map) for d in per_scene]
+                estimates += detections_to_estimates([scene.sample], per_scene, [seconds])
+                done += 1
+        except Exception as exc:
+            kept = self._keep_partial(out_csv, estimates, done)
+            saved = (f"the {len(estimates)} estimates of the {done} groups before it are in {kept}" if kept
+                     else "no group was done")
+            raise PredictionStopped(f"stopped at {group_name(dataset, done)} of {len(dataset)}: {exc}; {saved}",
+                                    kept, done) from exc
+        except KeyboardInterrupt:
+            self._keep_partial(out_csv, estimates, done)
+            raise
         write_bop_results(out_csv, estimates, unit="m")
         return len(estimates)
+
+    @staticmethod
+    def _keep_partial(out_csv, estimates: list, done: int) -> Path | None:
+        if not done:
+            return None
+        path = partial_path(out_csv)
+        write_bop_results(path, estimates, unit="m")
+        return path

@@ -9,7 +9,6 @@
   pile.py     parts dropped into an open bin and settled by ray-cast contact
   sensor.py   structured-light depth sensor model: noise, dropout, projector shadows, quantisation
   synth.py    the generator: in-memory samples, or a BOP dataset on disk the loader reads back
-  synth_cli.py  the `sdt6d synth` command
   bin_scene.py  the demo's simple bin of solids and its ring of cameras (demo, benchmarks, tests)
 
 Units: metres inside; millimetres only at the BOP file boundary. Extrinsics are world->camera

@@ -28,6 +28,7 @@ Bad data raises `BopFormatError` naming the file and what was expected.
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 from typing import Callable, Optional, Sequence, Union
@@ -133,6 +134,20 @@ def load_ply_vertices_faces(path: Path):
 
 def _suffix(sensor: str) -> str:
     return f"_{sensor}" if sensor else ""
+
+
+def _depth_scale(cam: dict, where: str) -> float:
+    """A scene_camera entry's depth_scale (BOP: millimetres per depth unit; 1 when absent). Zero,
+    negative, NaN or infinite scales would empty or corrupt the view, so they raise."""
+    value = cam.get("depth_scale", 1.0)
+    try:
+        scale = float(value)
+    except (TypeError, ValueError):
+        scale = math.nan
+    if isinstance(value, bool) or not (math.isfinite(scale) and scale > 0):
+        raise BopFormatError(f"{where}: depth_scale must be a positive finite number (mm per depth unit), "
+                             f"got {value!r}")
+    return scale
 
 
 def _matrix(entry, key, n, where):
@@ -324,7 +339,7 @@ class BopDataset:
         if ref_name not in sensors:
             raise BopFormatError(f"{d}: reference sensor {ref_name!r} not among the group's views {views}")
         ref = sensors.index(ref_name)
-        depths, Ks, Ts, per_view_gt, per_view_info = [], [], [], [], []
+        depths, Ks, Ts, per_view_gt, per_view_info, scales = [], [], [], [], [], []
         for s, im in views:
             sc = scene[s]
             where = f"{sc['cam_path']} [{im}]"
@@ -338,9 +353,10 @@ class BopDataset:
                 T = np.eye(4)  # one view: its camera frame is the world
             else:
                 T = pose_from_bop(_matrix(cam, "cam_R_w2c", 9, where), _matrix(cam, "cam_t_w2c", 3, where))
-            scale = float(cam.get("depth_scale", 1.0))
+            scale = _depth_scale(cam, f"{sc['cam_path']} image {im}")
             depth = load_depth_png(d / f"depth{_suffix(s)}" / f"{im:06d}.png", scale, self._camera_size(s))
             depths.append(depth)
+            scales.append(scale)
             Ks.append(K)
             Ts.append(T)
             gts = sc["gt"].get(str(im), [])
@@ -386,8 +402,7 @@ class BopDataset:
             scene_id=sid, group_id=index, depths=depths, Ks=np.array(Ks), T_w2c=np.array(Ts), sensors=sensors,
             image_ids=[im for _, im in views], poses_m2w=poses, obj_ids=np.array(obj_ids, dtype=np.int64),
             visib_fract=visib, reference_view=ref, instance_masks=masks if any_mask else None,
-            meta={"depth_scale": [float(scene[s]["camera"][str(im)].get("depth_scale", 1.0)) for s, im in views],
-                  "source": str(self.root)})
+            meta={"depth_scale": scales, "source": str(self.root)})
 
     def _camera_size(self, sensor: str):
         """(W, H) from camera[_S].json at the root, when the dataset has one."""

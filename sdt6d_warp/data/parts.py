@@ -416,6 +416,7 @@ def flanged_fitting(obj_id=8, bore=0.008, pipe=0.0115, flange=0.021, flange_heig
 
 
 PART_BUILDERS = [angle_bracket, corner_bracket, thin_t_bracket, hex_nut, spur_gear, u_bolt, elbow_fitting, flanged_fitting]
+PART_NAMES = tuple(b.__name__ for b in PART_BUILDERS)  # the names configs and `sdt6d synth --parts` use
 
 
 class PartLibrary:

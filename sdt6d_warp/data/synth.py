@@ -22,7 +22,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional, Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 import warp as wp
@@ -269,37 +269,48 @@ def write_scene(root: Path, split: str, scene: SynthScene, names: Sequence[str])
             write_png(scene_dir / f"mask_visib_{name}" / f"{im:06d}_{i:06d}.png", np.where(mask == i, 255, 0).astype(np.uint8))
 
 
+def synth_info(generator: SceneGenerator, seed: int, num_scenes: int, split: str, complete: bool) -> dict:
+    """synth_info.json: the generator's settings and seed; `complete` False while scenes are
+    still being written (a run stopped midway leaves it so, and the folder is known as ours)."""
+    return {
+        "generator": "sdt6d_warp.data.synth", "complete": bool(complete), "seed": int(seed),
+        "num_scenes": int(num_scenes), "split": split, "sensors": generator.sensor_names,
+        "reference_sensor": generator.sensor_names[0], "num_objects": list(generator.num_objects),
+        "image_sizes": [list(s) for s in generator.rig.sizes()],
+        "bin": {"inner_size": list(generator.bin_spec.inner_size), "height": generator.bin_spec.height},
+        "sensor_model": generator.sensor.__dict__, "parts": {str(p.obj_id): p.name for p in generator.library}}
+
+
 def write_bop_dataset(generator: SceneGenerator, out_dir, num_scenes: int, seed: int, split: str = "train",
-                      contact_sheet: bool = True) -> list:
+                      contact_sheet: bool = True, on_scene: Callable[[int], None] | None = None) -> list:
     """Generate `num_scenes` scenes and write them as a BOP dataset under `out_dir`.
 
-    Returns the generated SynthScene objects' samples (for checking); writes models/, the split,
-    camera_<sensor>.json (intrinsics of the first scene), synth_info.json (the generator's
-    settings and seed) and, by default, contact_sheet.png of the measured depth images.
+    Returns the generated SynthScene objects' samples (for checking); writes synth_info.json (the
+    generator's settings and seed; first with complete: false, rewritten with true at the end),
+    models/, the split, camera_<sensor>.json (intrinsics of the first scene) and, by default,
+    contact_sheet.png of the measured depth images. on_scene(k) is called after scene k is written.
     """
     root = Path(out_dir)
     if num_scenes < 1:
         raise ValueError(f"num_scenes must be >= 1, got {num_scenes}")
+    write_json(root / "synth_info.json", synth_info(generator, seed, num_scenes, split, complete=False))
     write_models(root, generator.library)
     samples = []
     for k in range(num_scenes):
         scene = generator.generate(seed, scene_index=k)
         write_scene(root, split, scene, generator.sensor_names)
         samples.append(scene.sample)
+        if on_scene is not None:
+            on_scene(k)
         if k == 0:
             for c, name in enumerate(generator.sensor_names):
                 K = scene.sample.Ks[c]
                 w, h = scene.sample.image_sizes[c]
                 write_json(root / f"camera_{name}.json", {"cx": K[0, 2], "cy": K[1, 2], "fx": K[0, 0], "fy": K[1, 1],
                                                          "width": w, "height": h, "depth_scale": generator.sensor.depth_scale})
-    write_json(root / "synth_info.json", {
-        "generator": "sdt6d_warp.data.synth", "seed": int(seed), "num_scenes": int(num_scenes), "split": split,
-        "sensors": generator.sensor_names, "reference_sensor": generator.sensor_names[0],
-        "num_objects": list(generator.num_objects), "bin": {"inner_size": list(generator.bin_spec.inner_size),
-                                                            "height": generator.bin_spec.height},
-        "sensor_model": generator.sensor.__dict__, "parts": {str(p.obj_id): p.name for p in generator.library}})
     if contact_sheet:
         write_png_rgb(root / "contact_sheet.png", depth_contact_sheet(samples[: min(len(samples), 4)]))
+    write_json(root / "synth_info.json", synth_info(generator, seed, num_scenes, split, complete=True))
     return samples
 
 

@@ -7,7 +7,6 @@
   report       tables laid out as the paper's
   bop_eval     a BOP dataset (sdt6d_warp.data.bop) turned into evaluate_bop24's models and GT;
                evaluate_results_csv scores a results CSV against it (import it directly)
-  eval_cli     the `sdt6d eval-bop` command
 Symmetry transformations come from sdt6d_warp.data.symmetry (the toolkit's construction).
 Lengths are in the caller's unit (metres in this library); BOP files are in millimetres.
 """

@@ -6,7 +6,10 @@ to `bop_ap.evaluate_bop24`.
   image_gts(dataset)              {(scene_id, im_id): ImageGT} of the reference camera of every
                                   image group, in the dataset's order (the toolkit's target order)
   bop24_inputs(dataset)           both of the above, for the objects in the ground truth
-  evaluate_results_csv(root, csv) read a BOP CSV and return evaluate_bop24's scores dict
+  unknown_estimates(est, gt, ids) the rows naming scenes, images or objects the dataset lacks
+  evaluate_results_csv(root, csv) read a BOP CSV and return evaluate_bop24's scores dict; rows
+                                  the dataset lacks raise UnknownEstimates (or are skipped, as
+                                  the BOP toolkit does, with ignore_unknown=True)
 
 Estimates are scored in the reference camera of each group (BopDataset.reference_sensor, by
 default the BOP toolkit's eval sensor, e.g. IPD's photoneo), so `im_id` in the CSV is the
@@ -27,7 +30,8 @@ from ..data.sample import mm_to_m
 from .bop_ap import EvalModel, GTInstance, ImageGT, evaluate_bop24
 from .results_io import convert_length, read_bop_results
 
-__all__ = ["eval_models_info", "eval_models", "image_gts", "bop24_inputs", "evaluate_results_csv"]
+__all__ = ["eval_models_info", "eval_models", "image_gts", "bop24_inputs", "unknown_estimates", "UnknownEstimates",
+           "evaluate_results_csv"]
 
 # the factors evaluate_bop24 needs, taken from the one conversion at the BOP boundary
 _M_PER_MM = float(mm_to_m(1.0))
@@ -96,6 +100,34 @@ def bop24_inputs(dataset: BopDataset, max_sym_disc_step: float = 0.01) -> tuple[
     return eval_models(dataset, obj_ids, max_sym_disc_step), gt
 
 
+class UnknownEstimates(ValueError):
+    """Rows of a results file that name scenes, images or objects the dataset does not have (a
+    results file of another dataset or split scores 0 without a word otherwise)."""
+
+
+def unknown_estimates(estimates: Sequence, gt: dict, obj_ids: Iterable[int]) -> list[tuple[int, str]]:
+    """(row index, what the dataset lacks) of every estimate whose scene, reference image (the
+    keys of `gt`) or object (`obj_ids`, the dataset's models) is not in the dataset."""
+    scenes = {s for s, _ in gt}
+    known_objects = {int(o) for o in obj_ids}
+    out = []
+    for k, e in enumerate(estimates):
+        if e.scene_id not in scenes:
+            out.append((k, f"scene {e.scene_id}"))
+        elif (e.scene_id, e.im_id) not in gt:
+            out.append((k, f"image {e.im_id} of scene {e.scene_id}"))
+        elif e.obj_id not in known_objects:
+            out.append((k, f"object {e.obj_id}"))
+    return out
+
+
+def describe_unknown(unknown: list[tuple[int, str]], total: int, results, split_dir, shown: int = 3) -> str:
+    """One line naming the first `shown` unknown rows (1-based rows of estimates)."""
+    first = ", ".join(f"row {k + 1} ({what})" for k, what in unknown[:shown])
+    more = f" and {len(unknown) - shown} more" if len(unknown) > shown else ""
+    return f"{results}: {len(unknown)} of {total} rows name what {split_dir} does not have: {first}{more}"
+
+
 def open_for_scoring(dataset_root, split: str = "test", sensor: Optional[str] = None,
                      scene_ids: Optional[Sequence[int]] = None) -> BopDataset:
     """A BopDataset that reads only the reference sensor's files (depth for the image width, no
@@ -115,18 +147,29 @@ def open_for_scoring(dataset_root, split: str = "test", sensor: Optional[str] = 
 
 def evaluate_results_csv(dataset_root: str | os.PathLike, results_csv: str | os.PathLike, split: str = "test",
                          sensor: Optional[str] = None, exclude_obj_ids: Iterable[int] = (),
-                         scene_ids: Optional[Sequence[int]] = None, device=None, **evaluate_kwargs) -> dict:
+                         scene_ids: Optional[Sequence[int]] = None, device=None, ignore_unknown: bool = False,
+                         **evaluate_kwargs) -> dict:
     """BOP24 scores (evaluate_bop24's dict) of a BOP CSV of estimates in the reference camera.
 
     sensor: the reference sensor scored (default as open_for_scoring); exclude_obj_ids:
-    objects reported but left out of the means (18 for IPD in the SDT-6D paper); further keyword
-    arguments go to evaluate_bop24. The dict also names the dataset, split, sensor and results.
+    objects reported but left out of the means (18 for IPD in the SDT-6D paper); rows naming
+    scenes, images or objects the dataset lacks raise UnknownEstimates unless `ignore_unknown`
+    (then they are skipped and counted in num_estimates_unknown); further keyword arguments go to
+    evaluate_bop24. The dict also names the dataset, split, sensor and results, and lists the
+    scored objects no estimate names (objects_without_estimates: they score 0).
     """
     estimates = read_bop_results(results_csv, unit="m")
     dataset = open_for_scoring(dataset_root, split, sensor, scene_ids)
     models, gt = bop24_inputs(dataset)
+    unknown = unknown_estimates(estimates, gt, eval_models_info(dataset)[0])
+    if unknown and not ignore_unknown:
+        raise UnknownEstimates(describe_unknown(unknown, len(estimates), results_csv, dataset.split_dir))
+    skipped = {k for k, _ in unknown}
+    estimates = [e for k, e in enumerate(estimates) if k not in skipped]
     scores = evaluate_bop24(estimates, gt, models, mm_per_unit=_MM_PER_M, exclude_obj_ids=exclude_obj_ids,
                             device=device, **evaluate_kwargs)
+    named = {e.obj_id for e in estimates}
     scores.update({"dataset": str(dataset_root), "split": split, "sensor": dataset.reference_sensor,
-                   "results": str(results_csv), "num_images": len(gt)})
+                   "results": str(results_csv), "num_images": len(gt), "num_estimates_unknown": len(unknown),
+                   "objects_without_estimates": sorted(o for o in models if o not in named)})
     return scores

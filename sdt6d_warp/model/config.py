@@ -24,6 +24,7 @@ NORMS = ("batch", "layer")
 SIGMA_UNITS = ("mm", "fine", "coarse")
 WINDOW_BRANCHES = ("small", "medium")
 CLASS_WEIGHTINGS = ("none", "inverse_log")
+ROPE_MIN_HEAD_DIM = 6  # one rotated pair of dims per axis x, y, z (model/attention.py, rope_frequencies)
 
 
 class ConfigError(ValueError):
@@ -205,6 +206,12 @@ class ModelConfig:
         _check(0 <= self.topk_tau <= 1, f"topk_tau must be in [0, 1], got {self.topk_tau}")
         _check(self.pose_channels % self.attn_heads == 0,
                f"pose_channels ({self.pose_channels}) must be a multiple of attn_heads ({self.attn_heads})")
+        # the pose head's 3-D rotary encoding rotates one pair of a head's dims per axis at least
+        # (attention.rope_frequencies), so each head needs ROPE_MIN_HEAD_DIM channels
+        head_dim = self.pose_channels // self.attn_heads
+        _check(head_dim >= ROPE_MIN_HEAD_DIM,
+               f"attn_heads ({self.attn_heads}) leaves pose_channels / attn_heads = {head_dim} channels a head; "
+               f"the 3-D rotary encoding needs at least {ROPE_MIN_HEAD_DIM} (fewer heads or more pose_channels)")
         _positive("small_window", self.small_window)
         _positive("medium_window", self.medium_window)
         _check(len(self.window_branches) >= 1 and all(b in WINDOW_BRANCHES for b in self.window_branches)
