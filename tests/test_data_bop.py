@@ -1,6 +1,7 @@
 """BOP loader on hand-written IPD-style files: sensor suffixes, depth_scale 0.1 and 1.0, image
 sizes differing per sensor, GT lists in different orders, grouping, and the error messages."""
 import json
+import re
 
 import numpy as np
 import pytest
@@ -147,6 +148,21 @@ def test_errors_name_the_file(tmp_path):
         BopDataset(tmp_path)[1]
     with pytest.raises(BopFormatError, match="split folder not found"):
         BopDataset(tmp_path, split="val")
+
+
+@pytest.mark.parametrize("scale", [float("nan"), float("inf"), 0, -1.0, "0.1", True, None])
+def test_a_depth_scale_that_is_no_positive_number_names_the_file_and_image(tmp_path, scale):
+    # such a scale would empty the view (or fill it with NaN) while the sample still counts it
+    scene = write_ipd_style(tmp_path)
+    path = scene / "scene_camera_cam1.json"
+    cams = json.loads(path.read_text())
+    cams["1"]["depth_scale"] = scale
+    path.write_text(json.dumps(cams))  # json writes NaN and Infinity, as a careless exporter does
+    ds = BopDataset(tmp_path)
+    assert ds[0].meta["depth_scale"] == [1.0, 0.1]  # image 0 keeps its scales (cam1, photoneo)
+    with pytest.raises(BopFormatError, match=r"scene_camera_cam1\.json image 1: depth_scale must be a positive "
+                                             r"finite number .*got " + re.escape(repr(scale))):
+        ds[1]
 
 
 def test_ipd_reference_defaults_to_the_toolkits_eval_sensor(tmp_path):

@@ -95,7 +95,7 @@ def check_objects(objects) -> tuple[int, int]:
         raise UsageError(f"--objects takes K or MIN MAX, got {len(values)} values")
     lo, hi = values[0], values[-1]
     if not 1 <= lo <= hi:
-        raise UsageError(f"--objects must be at least 1 (MIN <= MAX), got {' '.join(map(str, values))}")
+        raise UsageError(f"--objects takes K >= 1, or MIN MAX with 1 <= MIN <= MAX, got {' '.join(map(str, values))}")
     return lo, hi
 
 
@@ -126,8 +126,8 @@ def check_split(split: str) -> str:
 
 
 def disk_estimate(scenes: int, cameras: int, image_size) -> str:
-    mb = scenes * cameras * image_size[0] * image_size[1] * BYTES_PER_PIXEL / 1e6 + 0.2
-    return f"{mb / 1e3:.1f} GB" if mb >= 1e3 else f"{mb:.0f} MB"
+    mb = scenes * cameras * image_size[0] * image_size[1] * BYTES_PER_PIXEL / 1e6 + 0.2  # + the models
+    return f"{mb / 1e3:.1f} GB" if mb >= 1e3 else f"{mb:.0f} MB" if mb >= 1 else "1 MB or less"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -167,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
     out = checks.output_folder(args.out, "--out")
     previous = previous_dataset(out)
     if previous is not None and not args.overwrite:
-        raise UsageError(f"--out {out}: holds a dataset ({previous.get('num_scenes')} scenes of split "
+        raise UsageError(f"--out {out}: holds a dataset ({previous.get('num_scenes')} scene(s) of split "
                          f"{previous.get('split')!r}); --overwrite replaces it")
     device = checks.device(args.device, torch_needed=False)
 

@@ -125,12 +125,13 @@ def run(args: argparse.Namespace) -> int:
     if args.time_limit is not None:
         checks.positive(args.time_limit, "--time-limit", "seconds")
     launching = args.gpus > 1 and not from_environment().enabled
-    device = checks.device("cuda" if launching else args.device)
-    if launching:
+    if launching:  # torchrun's processes take cuda:0 .. cuda:N-1
         import torch
 
-        if torch.cuda.device_count() < args.gpus:
-            raise UsageError(f"--gpus {args.gpus}: this host has {torch.cuda.device_count()} CUDA device(s)")
+        found = torch.cuda.device_count() if torch.cuda.is_available() else 0
+        if found < args.gpus:
+            raise UsageError(f"--gpus {args.gpus}: this host has {found} CUDA device(s) torch can use")
+    device = checks.device("cuda" if launching else args.device)
     config = load_checked_config(args.config, args.overrides)
     check_data(config, f"config {args.config}")
     # under torchrun every rank runs this; rank 0 alone owns the run folder

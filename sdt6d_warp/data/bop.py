@@ -140,14 +140,11 @@ def _depth_scale(cam: dict, where: str) -> float:
     """A scene_camera entry's depth_scale (BOP: millimetres per depth unit; 1 when absent). Zero,
     negative, NaN or infinite scales would empty or corrupt the view, so they raise."""
     value = cam.get("depth_scale", 1.0)
-    try:
-        scale = float(value)
-    except (TypeError, ValueError):
-        scale = math.nan
-    if isinstance(value, bool) or not (math.isfinite(scale) and scale > 0):
+    is_number = isinstance(value, (int, float)) and not isinstance(value, bool)
+    if not (is_number and math.isfinite(value) and value > 0):
         raise BopFormatError(f"{where}: depth_scale must be a positive finite number (mm per depth unit), "
                              f"got {value!r}")
-    return scale
+    return float(value)
 
 
 def _matrix(entry, key, n, where):
