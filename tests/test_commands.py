@@ -96,6 +96,27 @@ def test_predict_names_the_objects_it_does_not_know_and_writes_the_datasets_ids(
     assert [(e.obj_id, e.score) for e in read_bop_results(out)] == [(6, 0.9), (4, 0.8)]
 
 
+def test_predict_with_a_checkpoint_of_a_bop_dataset(tmp_path, capsys, monkeypatch):
+    from sdt6d_warp.train.predict import Predictor
+
+    monkeypatch.setattr(Predictor, "detect", lambda self, scenes: ([{"obj_ids": np.array([4]), "scores": np.array([0.5]),
+                                                                    "poses": np.eye(4)[None]}], 0.01, None))
+    root = tmp_path / "ds"
+    write_dataset(root, ["hex_nut", "spur_gear"], scenes=1)  # ids 4 and 5
+    for name, sets in (("here", [f"data.root={root}"]), ("elsewhere", ["data.root=/nonexistent/train",
+                                                                       "data.obj_ids=[4, 5]"])):
+        config = load_config("tiny.yaml", ["data.source=bop", "model.num_classes=2", *sets])
+        path = tmp_path / f"{name}.pt"
+        save_checkpoint(path, {"model": SDT6D(config.model).state_dict(), "config": config.to_dict()})
+        out = tmp_path / f"{name}.csv"
+        rc, printed, err = run_cli(capsys, "predict", "--checkpoint", path, "--dataset", root, "--out", out,
+                                   "--no-progress")
+        assert rc == 0, err
+        # trained on this dataset: its models are compared; trained elsewhere: ids only, and said so
+        assert ("matched by id only" in printed) == (name == "elsewhere"), printed
+        assert [e.obj_id for e in read_bop_results(out)] == [4]
+
+
 def test_map_objects_renames_and_leaves_out_the_unmapped():
     poses = np.tile(np.eye(4), (3, 1, 1))
     poses[:, 0, 3] = [1.0, 2.0, 3.0]

@@ -52,6 +52,8 @@ def world(tmp_path_factory) -> Path:
     write_bop_dataset(gen, w / "ds", 1, seed=5, split="test", contact_sheet=False)
     state = tiny_checkpoint(w / "ckpt.pt")
     tiny_checkpoint(w / "other_parts.pt", ["data.parts=[u_bolt, elbow_fitting]", "model.num_classes=2"])
+    tiny_checkpoint(w / "bop_elsewhere.pt", ["data.source=bop", "data.root=/nonexistent/train",
+                                             "data.obj_ids=[1, 4, 5, 7]", "model.num_classes=4"])
     torch.save(torch.zeros(3), w / "tensor.pt")
     (w / "notes.pt").write_text("these are my notes, not a checkpoint\n")
     torch.save({"model": state["model"]}, w / "no_config.pt")
@@ -172,6 +174,8 @@ CASES = [
     ("predict-out-exists", lambda w, t: predict(w, t, "--out", w / "existing.csv"), "--overwrite"),
     ("predict-no-common-object", lambda w, t: predict(w, t, checkpoint=w / "other_parts.pt"), "knows none"),
     ("predict-other-models-same-ids", lambda w, t: predict(w, t, dataset=w / "ds_other_models"), "other models"),
+    ("predict-bop-checkpoint-without-its-models", lambda w, t: predict(w, t, checkpoint=w / "bop_elsewhere.pt"),
+     "/nonexistent/train is not on this machine"),
     ("predict-object-map-syntax", lambda w, t: predict(w, t, "--object-map", "4:1"), "--object-map"),
     ("predict-object-map-unknown-id", lambda w, t: predict(w, t, "--object-map", "99=4"), "99"),
     ("predict-depth-scale-zero", lambda w, t: predict(w, t, dataset=w / "ds_zero"), "scene_camera_cam0.json image 0"),

@@ -79,24 +79,29 @@ def match_checkpoint_objects(config, dataset, object_map, checkpoint: Path):
     return match
 
 
-def bop_objects(config, dataset_root: Path, split: str, match):
-    """The checkpoint's ObjectSet (every class the network has): the procedural parts, or the
-    models of its BOP training set where that is here, else the dataset's own models."""
+def bop_objects(config, dataset_root: Path, split: str, match, mapped: bool):
+    """The checkpoint's ObjectSet (every class the network has): the procedural parts; for a BOP
+    checkpoint the dataset's own models where it has all of the checkpoint's objects under their
+    ids (the match found them the same), else the models of the checkpoint's training set, which
+    must then be on this machine."""
     from dataclasses import replace
 
     from sdt6d_warp.data.bop import BopFormatError
     from sdt6d_warp.train.loop import build_objects
     from sdt6d_warp.train.object_match import training_models_info
 
-    with as_usage_errors(BopFormatError):
-        if config.data.source == "synthetic" or training_models_info(config) is not None:
+    with as_usage_errors(BopFormatError, ValueError):
+        if config.data.source == "synthetic":
             return build_objects(config)[0]
-        missing = [o for o in match.model_ids if o not in match.dataset_ids]
-        if missing:
-            raise UsageError(f"--checkpoint: its objects {_ids(missing)} are not in {dataset_root}/models and its "
-                             f"training set {config.data.root} is not here to give their models")
-        here = replace(config, data=replace(config.data, root=str(dataset_root), obj_ids=match.model_ids))
-        return build_objects(here, split=split)[0]
+        if not mapped and all(o in match.dataset_ids for o in match.model_ids):
+            here = replace(config, data=replace(config.data, root=str(dataset_root), obj_ids=match.model_ids))
+            return build_objects(here, split=split)[0]
+        if training_models_info(config) is None:
+            why = "--object-map maps them" if mapped else \
+                f"its objects {_ids(o for o in match.model_ids if o not in match.dataset_ids)} are not in the dataset"
+            raise UsageError(f"--checkpoint: its own models are needed ({why}), and its training set "
+                             f"{config.data.root} is not on this machine")
+        return build_objects(config)[0]
 
 
 def run(args: argparse.Namespace) -> int:
@@ -125,12 +130,14 @@ def run(args: argparse.Namespace) -> int:
         from sdt6d_warp.data.bop import BopFormatError
         from sdt6d_warp.train.data import BopScenes
 
-        config.data.root = str(args.dataset)
+        from dataclasses import replace
+
+        # config.data stays the checkpoint's (its objects' source); the scenes are the dataset's
         with as_usage_errors(BopFormatError):
-            scenes = BopScenes(config.data, args.split, objects=None)  # its objects follow from the match
+            scenes = BopScenes(replace(config.data, root=str(args.dataset)), args.split, objects=None)
         match = match_checkpoint_objects(config, scenes.dataset, object_map, args.checkpoint)
-        objects = bop_objects(config, args.dataset, args.split, match)
-        scenes.objects, obj_id_map = objects, match.mapping
+        objects = bop_objects(config, args.dataset, args.split, match, mapped=object_map is not None)
+        scenes.objects, obj_id_map = objects, match.mapping  # the scenes' objects follow from the match
     return predict(args, model, config, objects, scenes, obj_id_map, device, out, partial)
 
 
