@@ -86,33 +86,37 @@ def world(tmp_path_factory) -> Path:
     return w
 
 
+def with_out(extra, default):
+    """The extra arguments, and --out `default` unless they name an --out."""
+    return list(extra) if "--out" in extra else [*extra, "--out", default]
+
+
 def synth(w, tmp, *extra):
-    return ["synth", "--out", tmp / "new", "--scenes", "1", "--no-progress", *extra]
+    return ["synth", "--scenes", "1", "--no-progress", *with_out(extra, tmp / "new")]
 
 
 def fuse(w, tmp, *extra, dataset=None):
     return ["fuse", "--dataset", dataset or w / "ds", "--scene", "0", "--voxel-size", "0.004",
-            *(extra if "--out" in extra else (*extra, "--out", tmp / "fused.ply"))]
+            *with_out(extra, tmp / "fused.ply")]
 
 
 def train(w, tmp, *extra):
-    return ["train", "--config", "tiny.yaml", "--no-progress", *(extra if "--out" in extra else
-                                                                  (*extra, "--out", tmp / "run"))]
+    return ["train", "--config", "tiny.yaml", "--no-progress", *with_out(extra, tmp / "run")]
 
 
 def predict(w, tmp, *extra, checkpoint=None, dataset=None):
-    return ["predict", "--checkpoint", checkpoint or w / "ckpt.pt", "--dataset", dataset or w / "ds", "--no-progress",
-            *(extra if "--out" in extra else (*extra, "--out", tmp / "results.csv"))]
+    return ["predict", "--checkpoint", checkpoint or w / "ckpt.pt", "--dataset", dataset or w / "ds",
+            "--no-progress", *with_out(extra, tmp / "results.csv")]
 
 
 def evaluate(w, tmp, *extra, results=None, dataset=None):
     return ["eval", "--dataset", dataset or w / "ds", "--results", results or w / "good.csv",
-            *(extra if "--out" in extra else (*extra, "--out", tmp / "scores.json"))]
+            *with_out(extra, tmp / "scores.json")]
 
 
 def demo(w, tmp, *extra, checkpoint=None):
     return ["demo", "--checkpoint", checkpoint or w / "ckpt.pt", "--scenes", "1", "--no-progress",
-            *(extra if "--out" in extra else (*extra, "--out", tmp / "demo"))]
+            *with_out(extra, tmp / "demo")]
 
 
 # (case id, argv of (world, the case's folder), what the one line must name)

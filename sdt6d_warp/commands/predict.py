@@ -124,21 +124,24 @@ def run(args: argparse.Namespace) -> int:
         with as_usage_errors(ValueError, prefix="--object-map: "):
             object_map = parse_object_map(args.object_map)
     model, config, _step = checks.model_checkpoint(args.checkpoint, "--checkpoint", device)
-    if mvycb:
-        scenes, objects, obj_id_map = mvycb_scenes(args, config)
-    else:
-        from sdt6d_warp.data.bop import BopFormatError
-        from sdt6d_warp.train.data import BopScenes
-
-        from dataclasses import replace
-
-        # config.data stays the checkpoint's (its objects' source); the scenes are the dataset's
-        with as_usage_errors(BopFormatError):
-            scenes = BopScenes(replace(config.data, root=str(args.dataset)), args.split, objects=None)
-        match = match_checkpoint_objects(config, scenes.dataset, object_map, args.checkpoint)
-        objects = bop_objects(config, args.dataset, args.split, match, mapped=object_map is not None)
-        scenes.objects, obj_id_map = objects, match.mapping  # the scenes' objects follow from the match
+    scenes, objects, obj_id_map = mvycb_scenes(args, config) if mvycb else bop_scenes(args, config, object_map)
     return predict(args, model, config, objects, scenes, obj_id_map, device, out, partial)
+
+
+def bop_scenes(args, config, object_map):
+    """(BopScenes of the split, the checkpoint's ObjectSet, {checkpoint id: dataset id})."""
+    from dataclasses import replace
+
+    from sdt6d_warp.data.bop import BopFormatError
+    from sdt6d_warp.train.data import BopScenes
+
+    # config.data stays the checkpoint's (where its objects come from); the scenes are the dataset's
+    with as_usage_errors(BopFormatError):
+        scenes = BopScenes(replace(config.data, root=str(args.dataset)), args.split, objects=None)
+    match = match_checkpoint_objects(config, scenes.dataset, object_map, args.checkpoint)
+    objects = bop_objects(config, args.dataset, args.split, match, mapped=object_map is not None)
+    scenes.objects = objects  # known once the match is made
+    return scenes, objects, match.mapping
 
 
 def mvycb_scenes(args, config):
@@ -152,6 +155,8 @@ def mvycb_scenes(args, config):
                          f"trained on {config.data.source!r} data, not on YCB-Video's objects")
     config.data.root = str(args.dataset)
     config.data.models_dir = args.models_dir or config.data.models_dir
+    if config.data.models_dir is None:
+        raise UsageError(f"--dataset {args.dataset} is an MV-YCB folder: --models-dir (YCB-Video models) is needed")
     checks.existing_folder(config.data.models_dir, "--models-dir")
     with as_usage_errors(MvYcbFormatError, ValueError):
         objects, _ = build_objects(config)

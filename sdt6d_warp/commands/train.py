@@ -6,7 +6,7 @@
 The run folder RUN gets last.pt, best.pt, config.yaml, validation.png and TensorBoard events in
 tb/ (train.loop.Trainer). A folder that already holds a run is refused, so two runs never mix
 their checkpoints or events: --resume RUN/last.pt continues that run in it, --overwrite removes
-the old run's files (RUN_FILES) first. Before anything is removed or written, the config is
+the old run's files (those five; RUN_FILES) first. Before anything is removed or written, the config is
 loaded and checked (keys, types, num_classes against the parts, heads against widths), the data
 it names are looked up (data.root, its splits, models_dir) and a checkpoint to resume is checked
 to be a training checkpoint of the same config.
