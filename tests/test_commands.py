@@ -117,6 +117,24 @@ def test_predict_with_a_checkpoint_of_a_bop_dataset(tmp_path, capsys, monkeypatc
         assert [e.obj_id for e in read_bop_results(out)] == [4]
 
 
+def test_match_objects_compares_models_and_checks_a_map():
+    from sdt6d_warp.train.object_match import match_objects, parse_object_map
+
+    nut = {"diameter": 30.0, "min_x": -15.0, "size_x": 30.0}
+    gear = {"diameter": 52.0, "min_x": -26.0, "size_x": 52.0}
+    match = match_objects({1: nut, 2: gear}, {1: dict(nut, diameter=30.004), 2: dict(gear, size_x=51.0), 3: nut})
+    assert match.mapping == {1: 1} and match.differing == [2]  # within 0.01 mm the same; 1 mm off another model
+    assert match.unknown_to_model == [2, 3] and match.unused_model_ids == [2] and match.models_compared
+    by_id = match_objects({1: None, 5: None}, {1: nut, 2: gear})
+    assert by_id.mapping == {1: 1} and not by_id.models_compared
+    assert match_objects({1: nut, 2: gear}, {7: nut, 8: gear}, parse_object_map("1=8, 2=7")).mapping == {1: 8, 2: 7}
+    for text, message in (("1=9", "does not have"), ("1=7,2=7", "one dataset object"), ("3=7", "does not know")):
+        with pytest.raises(ValueError, match=message):
+            match_objects({1: nut, 2: gear}, {7: nut, 8: gear}, parse_object_map(text))
+    with pytest.raises(ValueError, match="twice"):
+        parse_object_map("1=7,1=8")
+
+
 def test_map_objects_renames_and_leaves_out_the_unmapped():
     poses = np.tile(np.eye(4), (3, 1, 1))
     poses[:, 0, 3] = [1.0, 2.0, 3.0]
