@@ -51,7 +51,7 @@ class IcpProblem:
     match_offset: wp.array(dtype=wp.int32)  # first last_match slot of each instance
     target_group: wp.array(dtype=wp.int32)
     model_to_scene: int
-    max_d2: float
+    max_d2: wp.array(dtype=float)  # per instance: the squared correspondence distance
     tolerance: float
     max_iterations: int
 
@@ -91,8 +91,8 @@ def instance_setup(problem: IcpProblem, state: IcpState, b: int):
 
 
 @wp.func
-def correspondence(problem: IcpProblem, state: IcpState, j: int, slot: int, R: wp.mat33, t: wp.vec3, g: int,
-                   shift: wp.vec3):
+def correspondence(problem: IcpProblem, state: IcpState, b: int, j: int, slot: int, R: wp.mat33, t: wp.vec3,
+                   g: int, shift: wp.vec3):
     """Source point j in the solve frame (model frame, or world - t), its nearest target point
     in that frame and the squared distance; idx = INT_MAX when none is within the radius.
 
@@ -104,7 +104,7 @@ def correspondence(problem: IcpProblem, state: IcpState, j: int, slot: int, R: w
     if problem.model_to_scene != 0:
         src = R * x
     query = src + shift
-    d2 = problem.max_d2
+    d2 = problem.max_d2[b]
     idx = INT_MAX
     prev = state.last_match[slot]
     if prev >= 0:
@@ -203,7 +203,7 @@ def icp_point_to_point_step_kernel(problem: IcpProblem, step: int, state: IcpSta
     sum_dst = wp.vec3(0.0)
     sum_cross = wp.mat33(0.0)
     for j in range(start + lane, end, wp.block_dim()):
-        idx, d2, src, dst = correspondence(problem, state, j, slot0 + j, R, t, g, shift)
+        idx, d2, src, dst = correspondence(problem, state, b, j, slot0 + j, R, t, g, shift)
         if idx != INT_MAX:
             n += 1
             sum_d2 += d2
@@ -311,7 +311,7 @@ def icp_point_to_plane_step_kernel(problem: IcpProblem, step: int, state: IcpSta
     g_r = wp.vec3(0.0)
     g_t = wp.vec3(0.0)
     for j in range(start + lane, end, wp.block_dim()):
-        idx, d2, src, dst = correspondence(problem, state, j, slot0 + j, R, t, g, shift)
+        idx, d2, src, dst = correspondence(problem, state, b, j, slot0 + j, R, t, g, shift)
         if idx != INT_MAX:
             nrm = problem.target_normals[idx]
             r = wp.dot(src - dst, nrm)

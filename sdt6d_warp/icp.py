@@ -34,14 +34,13 @@ of the returned pose. An instance without any correspondence keeps its pose, wit
 inlier RMSE 0 (Open3D's values), never NaN; with one or two correspondences point-to-point only
 translates, and a point-to-plane system that does not constrain all six degrees of freedom (a
 flat patch) leaves the pose as it is. A correspondence is a pair within
-max_correspondence_distance (inclusive).
+max_correspondence_distance (inclusive): one distance for all instances, or (B,) one each.
 
 Arrays in follow sdt6d_warp._arrays; results come back as the kind of `scene_points` (float32
 poses, int32 iterations). Units are metres.
 """
 from __future__ import annotations
 
-import math
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -96,9 +95,11 @@ def batched_icp(
         raise ValueError(f"correspondence must be one of {_DIRECTIONS}, got {correspondence!r}")
     if int(max_iterations) < 0:
         raise ValueError(f"max_iterations must be >= 0, got {max_iterations}")
-    dist = float(max_correspondence_distance)
-    if not dist > 0 or math.isinf(dist):
-        raise ValueError(f"max_correspondence_distance must be a positive finite distance, got {max_correspondence_distance}")
+    dist = np.asarray(_arrays.to_numpy(max_correspondence_distance) if not np.isscalar(max_correspondence_distance)
+                      else max_correspondence_distance, dtype=np.float64)
+    if dist.ndim > 1 or not (dist.size and np.all(dist > 0) and np.all(np.isfinite(dist))):
+        raise ValueError(f"max_correspondence_distance must be a positive finite distance or one per instance, "
+                         f"got {max_correspondence_distance}")
     if not float(tolerance) >= 0:
         raise ValueError(f"tolerance must be >= 0, got {tolerance}")
     if int(check_every) < 1:
@@ -109,6 +110,10 @@ def batched_icp(
         scene_normals, name="batched_icp inputs"))
     T = check_rigid(T_init, "T_init", stack=True)
     B = T.shape[0]
+    if dist.ndim == 1 and dist.shape[0] != B:
+        raise ValueError(f"max_correspondence_distance must be one distance or one per instance ({B}), "
+                         f"got {dist.shape[0]}")
+    max_d2 = np.broadcast_to(dist * dist, (B,)).astype(np.float32)
     model_index, inst_model = index_models(model_points, model_batch, instance_model, B, device)
     sb = _arrays.to_warp(scene_batch, wp.int32, device, "scene_batch")
     if sb.shape[0] != _shape0(scene_points):
@@ -160,7 +165,7 @@ def batched_icp(
         wp.utils.array_scan(source_count, problem.match_offset, inclusive=False)
         problem.target_group = target_group
         problem.model_to_scene = int(model_to_scene)
-        problem.max_d2 = dist * dist
+        problem.max_d2 = wp.array(max_d2, dtype=float)
         problem.tolerance = float(tolerance)
         problem.max_iterations = int(max_iterations)
         num_slots = int(source.shape[0]) if not model_to_scene else int(np.asarray(

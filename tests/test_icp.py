@@ -265,6 +265,35 @@ def test_models_shared_across_instances(device):
     assert angle.max() < 0.01 and shift.max() < 1e-5
 
 
+def test_per_instance_correspondence_distances_equal_separate_runs(device):
+    """One distance per instance: each instance refines as it would alone with its own distance
+    (an instance's result never depends on the others')."""
+    rng = np.random.default_rng(8)
+    model, _ = part(1500, rng)
+    T_gt = world_poses(3, rng)
+    scene = np.concatenate([model[:1200] @ T[:3, :3].T + T[:3, 3] for T in T_gt]).astype(np.float32)
+    scene += rng.normal(0, 0.002, scene.shape).astype(np.float32)  # noise: the distance changes the inliers
+    batch = np.repeat(np.arange(3), 1200).astype(np.int32)
+    T0 = perturb(T_gt, math.radians(3), 0.004, rng)
+    distances = np.array([0.002, 0.004, 0.03])
+    mb = np.zeros(len(model), np.int32)
+    im = to_torch(device, np.zeros(3, np.int32))[0]
+    together = batched_icp(*to_torch(device, scene, batch, model, mb, T0), instance_model=im,
+                           max_iterations=15, max_correspondence_distance=distances, tolerance=0.0)
+    for b, d in enumerate(distances):
+        own = batch == b
+        alone = batched_icp(*to_torch(device, scene[own], np.zeros(own.sum(), np.int32), model, mb, T0[b:b + 1]),
+                            max_iterations=15, max_correspondence_distance=float(d), tolerance=0.0)
+        np.testing.assert_allclose(together.transformation.cpu().numpy()[b], alone.transformation.cpu().numpy()[0],
+                                   atol=1e-6)
+        assert float(together.fitness[b]) == pytest.approx(float(alone.fitness[0]), abs=1e-7)
+    fits = together.fitness.cpu().numpy()
+    assert fits[0] < fits[1] < fits[2]  # the distances were really used
+    with pytest.raises(ValueError, match="one per instance"):
+        batched_icp(*to_torch(device, scene, batch, model, mb, T0), instance_model=im,
+                    max_correspondence_distance=distances[:2])
+
+
 def test_bad_arguments():
     model = np.zeros((10, 3), np.float32)
     scene = np.zeros((4, 3), np.float32)

@@ -7,6 +7,7 @@ over the same scenes on one or two ranks, and a non-finite loss on one rank stop
 that rank's message (no rank is left waiting in the all-reduce)."""
 import os
 import socket
+import time
 
 import pytest
 import torch
@@ -119,11 +120,14 @@ def test_a_nan_on_one_rank_stops_every_rank_with_its_message(tmp_path):
     out = str(tmp_path / "nan")
     os.makedirs(out)
     context = mp.spawn(_rank_poisoned, args=(2, _free_port(), out), nprocs=2, join=False)
-    deadline = 300  # a hang (one rank waiting in the all-reduce) fails here instead of stalling CI
-    while not context.join(timeout=deadline):
-        for p in context.processes:
-            p.kill()
-        pytest.fail(f"the ranks did not stop together within {deadline} s")
+    # a hang (one rank waiting in the all-reduce) fails here instead of stalling CI; join returns
+    # False each time one process ends while another still runs
+    deadline = time.monotonic() + 300
+    while not context.join(timeout=max(deadline - time.monotonic(), 0.1)):
+        if time.monotonic() > deadline:
+            for p in context.processes:
+                p.kill()
+            pytest.fail("the ranks did not stop together within 300 s")
     results = []
     for rank in (0, 1):
         with open(os.path.join(out, f"rank{rank}.txt")) as f:

@@ -220,3 +220,22 @@ def test_non_finite_gradient_stops_before_the_update_naming_the_parameter(tmp_pa
     state = torch.load(tmp_path / "last.pt", weights_only=True)
     assert state["global_step"] == 2
     assert all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point())
+
+
+def test_validation_leaves_scenes_without_objects_out_of_the_roi_recall(tmp_path):
+    from dataclasses import replace
+
+    from sdt6d_warp.train.data import TrainScene
+    from sdt6d_warp.train.predict import Predictor
+
+    t = trainer(tmp_path, "data.train_scenes=1", "data.val_scenes=1")
+    scene = t.val_set[0]
+    s = scene.sample
+    empty = TrainScene(replace(s, poses_m2w=s.poses_m2w[:0], obj_ids=s.obj_ids[:0], visib_fract=s.visib_fract[:0],
+                               instance_masks=None), scene.classes[:0], scene.key + "-empty")
+    predictor = Predictor(t.model, t.objects, t.config, t.device, batcher=t.batcher)
+    alone = predictor.collect([scene], progress=False)
+    both = predictor.collect([scene, empty], progress=False)
+    assert len(alone["roi_recalls"]) == 1 and 0 < alone["roi_recalls"][0] <= 1
+    assert both["roi_recalls"] == alone["roi_recalls"]  # the empty scene is not a recall of 0
+    assert len(both["roi_drops"]) == 2

@@ -104,8 +104,11 @@ class Predictor:
             instance = self._assign_instances(batch)
             fg = instance >= 0
             kept = net_out.roi.keep[net_out.roi.fine_to_coarse]
-            out["roi_recalls"].append(float((kept & fg).sum()) / max(int(fg.sum()), 1))
-            out["roi_drops"].append(float((~kept & ~fg).sum()) / max(int((~fg).sum()), 1))
+            # a scene without objects (or without background) has no recall (drop): left out of the mean
+            if fg.any():
+                out["roi_recalls"].append(float((kept & fg).sum()) / int(fg.sum()))
+            if not fg.all():
+                out["roi_drops"].append(float((~kept & ~fg).sum()) / int((~fg).sum()))
             out["samples"].append(scene.sample)
             out["detections"].append(per_scene[0])
             out["times"].append(seconds)

@@ -9,7 +9,8 @@ gpu_status=0
 export PYTHONUNBUFFERED=1 WARP_CACHE_PATH=${WARP_CACHE_PATH:-/tmp/warp-cache}
 repo_root=$(cd "$(dirname "${BASH_SOURCE[0]}")/../.." && pwd)
 step() {
-  local cap=$1 name=$2; shift 2
+  # GPU_CAP_PERCENT scales every cap, to fit a shorter device window
+  local cap=$(( $1 * ${GPU_CAP_PERCENT:-100} / 100 )) name=$2; shift 2
   local t0=$SECONDS
   echo "=== $name (cap ${cap}s): $*" | tee -a "$gpu_logs/summary.txt"
   timeout --signal=INT --kill-after=20 "$cap" "$@" > "$gpu_logs/$name.log" 2>&1

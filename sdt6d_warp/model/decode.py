@@ -17,7 +17,8 @@ The model->world pose then places the model's bounding-box centre on the transla
 is a sort or a scatter over all votes of the batch; no Python loop runs over voxels or clusters.
 
 Refinement: one `icp.batched_icp` call for every instance of the batch, each against the scene
-points (FusedScene.icp_points) within icp_radius_rel x its diameter of its predicted centre.
+points (FusedScene.icp_points) within icp_radius_rel x its diameter of its predicted centre,
+correspondences up to icp_distance_rel x its own diameter (not another detection's).
 """
 from __future__ import annotations
 
@@ -164,7 +165,7 @@ def refine(det: Detections, icp_points: list[torch.Tensor], objects: ObjectSet, 
     result = batched_icp(pts[q].contiguous(), inst.to(torch.int32), objects.surface_points.to(device),
                          objects.surface_batch.to(device), det.poses, instance_model=det.classes.to(torch.int32),
                          max_iterations=config.icp_iterations,
-                         max_correspondence_distance=config.icp_distance_rel * float(diam.min()))
+                         max_correspondence_distance=config.icp_distance_rel * diam)  # each its own
     return Detections(det.batch, det.classes, det.obj_ids, det.scores, result.transformation.float(), det.poses_voted,
                       result.fitness.float())
 
