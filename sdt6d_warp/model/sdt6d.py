@@ -18,6 +18,7 @@ from dataclasses import dataclass
 
 import torch
 from torch import nn
+from torch.profiler import record_function
 
 from ..sparse.modules import SubMConv3d
 from ..sparse.tensor import SparseTensor
@@ -78,17 +79,24 @@ class SDT6D(nn.Module):
             raise ValueError(f"x has voxel_size {x.voxel_size}, the model was configured for {self.config.voxel_size}")
         if force_keep is not None and force_keep.shape != (len(x),):
             raise ValueError(f"force_keep must have shape ({len(x)},), got {tuple(force_keep.shape)}")
-        fine = run_stack(self.stem, self.stem_in(x))
-        roi = self.roi(fine)
+        # each stage is a named profiler range (free when no profiler runs): benchmarks/measure_stages.py
+        with record_function("sdt6d.stem"):
+            fine = run_stack(self.stem, self.stem_in(x))
+        with record_function("sdt6d.roi"):
+            roi = self.roi(fine)
         if stages == "roi":
             return SDT6DOutput(roi)
-        lifted, lifted_index = lift(fine, roi)
-        obj = self.objectness(lifted)
+        with record_function("sdt6d.lift"):
+            lifted, lifted_index = lift(fine, roi)
+        with record_function("sdt6d.objectness"):
+            obj = self.objectness(lifted)
         c = self.config
-        keep = None if force_keep is None else force_keep.to(lifted_index.device)[lifted_index]
-        selected = adaptive_topk(torch.sigmoid(obj.obj_logits.detach().float()), lifted.indices[:, 0], x.batch_size,
-                                 c.topk_tau, c.topk_min, c.topk_max, keep)
-        pose_in = torch.cat([obj.trunk.features[selected], obj.obj_features[selected]], dim=1)
-        pose = self.pose(subset(lifted, selected, pose_in))
+        with record_function("sdt6d.topk"):
+            keep = None if force_keep is None else force_keep.to(lifted_index.device)[lifted_index]
+            selected = adaptive_topk(torch.sigmoid(obj.obj_logits.detach().float()), lifted.indices[:, 0],
+                                     x.batch_size, c.topk_tau, c.topk_min, c.topk_max, keep)
+        with record_function("sdt6d.pose"):
+            pose_in = torch.cat([obj.trunk.features[selected], obj.obj_features[selected]], dim=1)
+            pose = self.pose(subset(lifted, selected, pose_in))
         return SDT6DOutput(roi, lifted_index, obj.obj_logits, obj.cls_logits, selected, pose.offsets, pose.rot6d,
                            pose.rotations)
