@@ -49,3 +49,19 @@ def median_seconds(fn, device: str, reps: int, warmup: int = 0) -> float:
         sync()
         times.append(time.perf_counter() - t0)
     return statistics.median(times)
+
+
+def held_out_scenes(checkpoint: str, seed: int, count: int, device: str):
+    """A trained checkpoint and `count` generated scenes of `seed` in its rig: (model, config, step,
+    objects on the device, SyntheticScenes, Batcher). Refuses a seed the checkpoint trained or
+    validated on, so every figure comes from scenes it never saw."""
+    from sdt6d_warp.train.checkpoint import load_model
+    from sdt6d_warp.train.data import Batcher, SyntheticScenes
+    from sdt6d_warp.train.loop import build_objects
+
+    model, config, step = load_model(checkpoint, device)
+    if seed in (config.data.train_seed, config.data.val_seed):
+        raise SystemExit(f"--seed {seed} is a training or validation seed of this checkpoint")
+    objects, library = build_objects(config)
+    scenes = SyntheticScenes(config.data, seed, count, "cpu", library)
+    return model, config, step, objects.to(device), scenes, Batcher(config.model, config.data, device)

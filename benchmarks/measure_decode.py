@@ -9,16 +9,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import itertools
 
 import torch
 
 from sdt6d_warp.metrics.bop_ap import evaluate_bop24
 from sdt6d_warp.metrics.sample_eval import detections_to_estimates, eval_models_of_parts, image_gt_of_sample
 from sdt6d_warp.model.decode import decode
-from sdt6d_warp.train.checkpoint import load_model
-from sdt6d_warp.train.data import Batcher, SyntheticScenes
-from sdt6d_warp.train.loop import build_objects
+from _common import held_out_scenes  # noqa: E402
 
 
 def main():
@@ -30,13 +27,9 @@ def main():
     ap.add_argument("--defaults-only", action="store_true", help="score the checkpoint's decoding settings alone")
     args = ap.parse_args()
     torch.set_num_threads(1)
-    model, config, step = load_model(args.checkpoint, args.device)
-    if args.seed in (config.data.train_seed, config.data.val_seed):
-        raise SystemExit(f"--seed {args.seed} is a training or validation seed of this checkpoint")
-    objects, library = build_objects(config)
-    objects = objects.to(args.device)
-    scenes = SyntheticScenes(config.data, args.seed, args.scenes, "cpu", library)
-    batcher = Batcher(config.model, config.data, args.device)
+    model, config, step, objects, scenes, batcher = held_out_scenes(args.checkpoint, args.seed, args.scenes,
+                                                                    args.device)
+    library = scenes.library
     cached = []
     with torch.no_grad():
         for i in range(args.scenes):

@@ -18,11 +18,8 @@ import statistics
 import torch
 from torch.profiler import ProfilerActivity, profile
 
-from sdt6d_warp.train.checkpoint import load_model
-from sdt6d_warp.train.data import Batcher, SyntheticScenes
-from sdt6d_warp.train.loop import build_objects
 from sdt6d_warp.model.criterion import SDT6DCriterion
-from _common import device_name  # noqa: E402
+from _common import device_name, held_out_scenes  # noqa: E402
 
 STAGES = ("stem", "roi", "lift", "objectness", "topk", "pose")
 
@@ -48,13 +45,8 @@ def main():
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    model, config, step = load_model(args.checkpoint, args.device)
-    if args.seed in (config.data.train_seed, config.data.val_seed):
-        raise SystemExit(f"--seed {args.seed} is a training or validation seed of this checkpoint")
-    objects, library = build_objects(config)
-    objects = objects.to(args.device)
-    scenes = SyntheticScenes(config.data, args.seed, args.scenes, "cpu", library)
-    batcher = Batcher(config.model, config.data, args.device)
+    model, config, step, objects, scenes, batcher = held_out_scenes(args.checkpoint, args.seed, args.scenes,
+                                                                    args.device)
     criterion = SDT6DCriterion(config.model, config.targets, objects)
     activities = [ProfilerActivity.CPU] + ([ProfilerActivity.CUDA] if args.device.startswith("cuda") else [])
     rows = []

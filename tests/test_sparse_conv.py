@@ -148,6 +148,19 @@ def test_unaligned_features(device, algo):
     torch.testing.assert_close(sparse_conv(unaligned, w, b, kmap, algo=algo).cpu().double(), ref, atol=1e-4, rtol=1e-4)
 
 
+def _k3_map(device, strided, shape, seed, density):
+    """Random sites, the map of a 3^3 conv over them (SubM, or stride 2 padding 1) and its dense
+    reference conv."""
+    idx = _sites(seed, shape=shape, density=density)
+    if strided:
+        kmap = build_conv_map(idx.to(device), shape, BATCH, 3, 2, 1)
+        conv = lambda d, w, b: F.conv3d(d, w.permute(0, 4, 1, 2, 3), b, stride=2, padding=1)  # noqa: E731
+    else:
+        kmap = build_subm_map(idx.to(device), shape, BATCH, 3)
+        conv = lambda d, w, b: F.conv3d(d, w.permute(0, 4, 1, 2, 3), b, padding=1)  # noqa: E731
+    return idx, kmap, conv
+
+
 @pytest.mark.parametrize("strided", [False, True])
 def test_offset_loop_chunks_and_wide_rows(device, strided):
     # 16-row chunks: every offset is cut into many pieces (the CPU offset loop runs chunk by chunk);
@@ -158,14 +171,7 @@ def test_offset_loop_chunks_and_wide_rows(device, strided):
 
 
 def _check_offset_loop_chunks(device, strided):
-    shape = [12, 12, 12]
-    idx = _sites(21, shape=shape, density=0.2)
-    if strided:
-        kmap = build_conv_map(idx.to(device), shape, BATCH, 3, 2, 1)
-        conv = lambda d, w, b: F.conv3d(d, w.permute(0, 4, 1, 2, 3), b, stride=2, padding=1)  # noqa: E731
-    else:
-        kmap = build_subm_map(idx.to(device), shape, BATCH, 3)
-        conv = lambda d, w, b: F.conv3d(d, w.permute(0, 4, 1, 2, 3), b, padding=1)  # noqa: E731
+    idx, kmap, conv = _k3_map(device, strided, [12, 12, 12], seed=21, density=0.2)
     assert kmap.pairs().offsets[-1] > 20 * 16  # many chunks
     _check_against_dense(device, "offset_loop", idx, kmap, conv, cin=64, cout=128, dtype=torch.float32)
     _check_against_dense(device, "offset_loop", idx, kmap, conv, cin=128, cout=64, dtype=torch.float32)
@@ -183,14 +189,7 @@ def test_gather_mm_pieces_match_dense_and_the_unchunked_result(device, strided, 
     from sdt6d_warp.sparse.conv_config import configured
     from sdt6d_warp.sparse.conv_gather_mm import pieces
 
-    shape = [10, 9, 8]
-    idx = _sites(33, shape=shape, density=0.25)
-    if strided:
-        kmap = build_conv_map(idx.to(device), shape, BATCH, 3, 2, 1)
-        conv = lambda d, w, b: F.conv3d(d, w.permute(0, 4, 1, 2, 3), b, stride=2, padding=1)  # noqa: E731
-    else:
-        kmap = build_subm_map(idx.to(device), shape, BATCH, 3)
-        conv = lambda d, w, b: F.conv3d(d, w.permute(0, 4, 1, 2, 3), b, padding=1)  # noqa: E731
+    idx, kmap, conv = _k3_map(device, strided, [10, 9, 8], seed=33, density=0.25)
     cin, cout = 8, 12
     pair_bytes = (cin + cout) * 4
     offsets = kmap.pairs().offsets
