@@ -142,3 +142,23 @@ def test_symmetric_rotation_loss_against_dense_reference():
     # zero at a symmetric equivalent that is not the target itself
     R_eq = R_true @ syms[:, 1]
     assert symmetric_rotation_loss(R_eq.float(), R_true.float(), pts.float(), syms.float(), 0.01).item() < 1e-8
+
+
+def test_default_topk_keeps_every_object_voxel_of_a_dense_bin():
+    """K follows the scene: 75,000 voxels above tau (a 40-part 2 mm bin has about 72k object
+    voxels, benchmarks/measure_topk.py) among 250,000 are all kept under the default bound; a
+    bound of 50,000 keeps the 50,000 highest."""
+    from sdt6d_warp.model.config import ModelConfig
+
+    c = ModelConfig()
+    g = torch.Generator().manual_seed(3)
+    n, objects = 250_000, 75_000
+    scores = torch.rand(n, generator=g) * c.topk_tau  # background below tau
+    hot = torch.randperm(n, generator=g)[:objects]
+    scores[hot] = c.topk_tau + (1 - c.topk_tau) * torch.rand(objects, generator=g).clamp(min=1e-6)
+    batch = torch.zeros(n, dtype=torch.long)
+    kept = adaptive_topk(scores, batch, 1, c.topk_tau, c.topk_min, c.topk_max)
+    assert torch.equal(kept, torch.sort(hot).values)
+    capped = adaptive_topk(scores, batch, 1, c.topk_tau, c.topk_min, 50_000)
+    best = torch.argsort(scores, descending=True, stable=True)[:50_000]
+    assert torch.equal(capped, torch.sort(best).values)
