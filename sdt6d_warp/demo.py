@@ -6,16 +6,19 @@
    (PRETRAINED: a weights-only file of train.checkpoint.export_model). Where none ships, the demo
    trains a stand-in in-process (train.loop.Trainer on --fallback-config for --train-seconds)
    and says so; the stand-in is kept as DIR/fallback_model.pt, which --checkpoint takes next time.
-2. Data: N scenes of a held-out seed (never the config's training or validation seed) from the
-   generator with the checkpoint's parts, cameras, image size and pile sizes, written in BOP
-   layout to DIR/dataset (data.synth.write_bop_dataset).
+2. Data: N bins of the accuracy suite's typical level (suite_levels: 15-25 parts, every kind
+   of the checkpoint's parts in each bin) in the checkpoint's rig (cameras, image size), drawn
+   from a held-out seed (never the config's training or validation seed, nor the suite's),
+   written in BOP layout to DIR/dataset (suite.write_level_dataset).
 3. Fuse + predict: each multi-view group read back from disk (train.data.BopScenes), fused as the
    checkpoint's config says, the network, DBSCAN + aggregation, one batched ICP
    (train.predict.Predictor.detect).
 4. Score: the BOP24 metrics of DIR/results.csv against DIR/dataset (metrics.bop_eval, as
-   `sdt6d eval` scores it): AP, AP25, AP25mm and the per-object table.
+   `sdt6d eval` scores it): AP, AP25, AP25mm and the per-object tables (the paper's IPD layout,
+   and one row per part named: AP, AP_MSSD, AP_MSPD).
 5. Pictures: DIR/overlay.png (sdt6d_warp.overlay: estimates and GT over the reference view of
-   one scene, correct / wrong under MSSD < 0.2 x diameter) and DIR/fused.ply (that scene's
+   one scene, correct / wrong under MSSD < 0.2 x diameter, each labelled with its part's name)
+   and DIR/fused.ply (that scene's
    surface: the views' depth points averaged per voxel, which ICP refines against, in grey; and
    the model points of the estimates drawn in overlay.png, one colour per instance).
 
@@ -25,7 +28,6 @@ first run also compiles Warp's kernels (cached for later runs under $WARP_CACHE_
 from __future__ import annotations
 
 import argparse
-import shutil
 import sys
 import time
 from dataclasses import replace
@@ -35,6 +37,7 @@ import numpy as np
 
 PRETRAINED = Path(__file__).resolve().parent / "pretrained" / "demo.pt"
 DEFAULT_SEED = 4242  # the held-out scenes; the shipped configs train on seed 0 and validate on 1000
+DEMO_LEVEL = "typical"  # the accuracy suite's level the demo's bins are drawn from
 FALLBACK_STEPS = 300  # the stand-in's schedule: 1 RoI warm-up epoch + 2 joint epochs of 100 steps
 
 
@@ -130,38 +133,16 @@ def _model(args, device, out: Path, progress: bool):
 # ---------------------------------------------------------------------------------------------
 # data
 # ---------------------------------------------------------------------------------------------
-class _Ticking:
-    """A SceneGenerator whose generate() also ticks a progress bar (write_bop_dataset calls it
-    once per scene); every other attribute is the generator's."""
-
-    def __init__(self, generator, bar):
-        self._generator, self._bar = generator, bar
-
-    def __getattr__(self, name):
-        return getattr(self._generator, name)
-
-    def generate(self, *args, **kwargs):
-        scene = self._generator.generate(*args, **kwargs)
-        self._bar.update(1)
-        return scene
-
-
 def write_dataset(config, root: Path, seed: int, count: int, device, library, progress: bool) -> None:
-    """`count` scenes of `seed` from the generator the config trains on, in BOP layout (split
-    test) under `root`; a dataset an earlier demo wrote there is replaced."""
-    from tqdm import tqdm
+    """`count` bins of the suite's typical level in the config's rig and parts, drawn from `seed`,
+    in BOP layout (split test) under `root`; a dataset an earlier demo wrote there is replaced."""
+    from .suite import SuiteError, write_level_dataset
+    from .suite_levels import LEVELS
 
-    from .data.synth import write_bop_dataset
-    from .train.data import SyntheticScenes
-
-    if root.exists():
-        if not (root / "synth_info.json").is_file():
-            raise DemoError(f"{root} exists and is not a dataset the demo wrote; choose another --out")
-        shutil.rmtree(root)
-    gen_device = str(device) if str(device).startswith("cuda") else "cpu"
-    generator = SyntheticScenes(config.data, seed, count, gen_device, library).generator
-    with tqdm(total=count, desc="generate", unit="scene", disable=not progress, leave=False) as bar:
-        write_bop_dataset(_Ticking(generator, bar), root, count, seed, split="test")
+    try:
+        write_level_dataset(config.data, LEVELS[DEMO_LEVEL], root, count, library, device, progress, seed=seed)
+    except SuiteError as exc:
+        raise DemoError(f"{exc} (--out)") from None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -201,8 +182,10 @@ def write_fused_ply(path: Path, scene_points: np.ndarray, drawn: list, obj_ids, 
 
 
 def draw_scene(out: Path, sample, detections: dict, models: dict, points_by_obj: dict, fused_points, min_score: float,
-               header: list, ap_line: str) -> tuple[int, int, int, int]:
-    """overlay.png and fused.ply of one scene; returns (correct, drawn estimates, found, counted GT)."""
+               header: list, ap_line: str, names: dict | None = None) -> tuple[int, int, int, int]:
+    """overlay.png and fused.ply of one scene, each pose labelled with its part's name (`names`
+    {obj_id: name}; the id where it has none); returns (correct, drawn estimates, found, counted GT)."""
+    names = names or {}
     from .metrics.bop_ap import VISIB_GT_MIN
     from .overlay import DEFAULT_THRESHOLD, GREEN, GREY, RED, Drawn, match_estimates, overlay_image, save_png
 
@@ -214,9 +197,10 @@ def draw_scene(out: Path, sample, detections: dict, models: dict, points_by_obj:
     ref = sample.reference_view
     visib = np.nan_to_num(sample.visib_fract[:, ref], nan=1.0)
     counted = visib >= VISIB_GT_MIN
-    est = [Drawn(points_by_obj[int(o)], p, GREEN if c else RED, f"{int(o)} s{s:.2f} e{e:.2f}".replace("einf", "e-"))
-           for o, s, p, c, e in zip(obj_ids, scores, poses, match.correct, match.error)]
-    gt = [Drawn(points_by_obj[int(o)], p, (GREEN if f else RED) if n else GREY, f"{int(o)}")
+    name = lambda o: names.get(int(o), str(int(o)))  # noqa: E731
+    est = [Drawn(points_by_obj[int(o)], p, GREEN if c else RED, f"{name(o)} {s:.2f}")
+           for o, s, p, c in zip(obj_ids, scores, poses, match.correct)]
+    gt = [Drawn(points_by_obj[int(o)], p, (GREEN if f else RED) if n else GREY, name(o))
           for o, p, f, n in zip(sample.obj_ids, sample.poses_m2w, match.found, counted)]
     n_ok, n_found = int(match.correct.sum()), int((match.found & counted).sum())
     title = header + [f"this scene: {n_ok} of {len(est)} estimates correct, {n_found} of {int(counted.sum())} "
@@ -224,7 +208,7 @@ def draw_scene(out: Path, sample, detections: dict, models: dict, points_by_obj:
     panels = [f"estimates with score >= {min_score:g} ({len(est)} of {len(detections['scores'])})",
               f"ground truth ({len(gt)} objects)"]
     legend = [f"Estimates: green correct, MSSD < {DEFAULT_THRESHOLD:g} x diameter over the part's symmetries "
-              f"(BOP's MSSD thresholds run 0.05 .. 0.5); red wrong. Label: obj_id, s score, e MSSD / diameter.",
+              f"(BOP's MSSD thresholds run 0.05 .. 0.5); red wrong. Label: the part, the estimate's score.",
               f"GT: green found by a correct estimate, red missed, grey less than {VISIB_GT_MIN:.0%} visible (BOP does "
               f"not count it).  Fill: model points in front of the measured surface; outline: the whole model."]
     image = overlay_image(sample.depths[ref], sample.Ks[ref], sample.T_w2c[ref], est, gt, title, panels, legend)
@@ -274,12 +258,13 @@ def _run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from .metrics.bop_eval import eval_models, evaluate_results_csv
-    from .metrics.report import bop_table
+    from .metrics.report import bop_table, object_table
     from .metrics.results_io import write_bop_results, write_scores_json
     from .metrics.sample_eval import detections_to_estimates
     from .model.config import ConfigError
     from .train.data import BopScenes
     from .train.loop import build_objects
+    from .suite_levels import LEVELS
     from .train.predict import Predictor
 
     device = _check(args)
@@ -319,8 +304,9 @@ def _run(args: argparse.Namespace) -> int:
     root = out / "dataset"
     write_dataset(config, root, args.seed, args.scenes, device, library, progress)
     times["data"] = time.perf_counter() - t0
-    print(f"data: {args.scenes} scenes, {d.cameras} cameras of {d.image_size[0]}x{d.image_size[1]}, "
-          f"{d.num_objects[0]}..{d.num_objects[1]} parts a bin, written to {root}/ (BOP layout)", flush=True)
+    lo, hi = LEVELS[DEMO_LEVEL].num_objects
+    print(f"data: {args.scenes} bins of the suite's {DEMO_LEVEL} level ({lo}..{hi} parts, every kind), {d.cameras} "
+          f"cameras of {d.image_size[0]}x{d.image_size[1]}, written to {root}/ (BOP layout)", flush=True)
 
     t0 = time.perf_counter()
     scenes = BopScenes(replace(d, root=str(root), sensors=None), "test", objects)
@@ -352,8 +338,9 @@ def _run(args: argparse.Namespace) -> int:
               f"{m.voxel_size * 1e3:g} mm)", f"model: {source}"]
     models = eval_models(scenes.dataset, sample.obj_ids)
     points = _drawing_points(scenes.dataset, list(sample.obj_ids) + list(np.asarray(detections["obj_ids"])))
+    names = {p.obj_id: p.name for p in library.parts}
     n_ok, n_drawn, n_found, n_counted = draw_scene(out, sample, detections, models, points, fused_points,
-                                                   args.min_score, header, ap_line)
+                                                   args.min_score, header, ap_line, names)
     times["pictures"] = time.perf_counter() - t0
     times["total"] = time.perf_counter() - began
     scores["demo"] = {"model": source, "device": device, "seed": args.seed, "scenes": args.scenes,
@@ -362,6 +349,8 @@ def _run(args: argparse.Namespace) -> int:
 
     print()
     print(bop_table(scores))
+    print()
+    print(object_table(scores["per_object"], names))
     print(f"scene {sample.scene_id} in the pictures: {n_ok} of {n_drawn} estimates with score >= {args.min_score:g} "
           f"correct (MSSD < 0.2 x diameter), {n_found} of {n_counted} counted GT found")
     print("times: " + ", ".join(f"{k} {v:.1f} s" for k, v in times.items()))

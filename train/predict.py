@@ -18,12 +18,14 @@ import torch
 from sdt6d_warp.metrics.bop_ap import evaluate_bop24
 from sdt6d_warp.metrics.results_io import write_bop_results
 from sdt6d_warp.metrics.sample_eval import detections_to_estimates, eval_models_of_parts, image_gt_of_sample
-from sdt6d_warp.model.decode import decode
+from sdt6d_warp.model.decode import aggregate_votes, refine
 from sdt6d_warp.model.objects import ObjectSet
 from sdt6d_warp.model.sdt6d import SDT6D
 
 from .config import ExperimentConfig, autocast_settings
 from .data import Batcher, TrainScene
+
+STAGES = ("fusion", "forward", "decoding", "icp")  # what Predictor.detect times when asked
 
 
 class Predictor:
@@ -33,23 +35,45 @@ class Predictor:
         self.batcher = batcher or Batcher(config.model, config.data, self.device, config.train.seed)
         self.use_autocast, self.autocast_dtype = autocast_settings(self.device, config.train.precision)
 
+    def _sync(self) -> None:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+
     @torch.no_grad()
-    def detect(self, scenes: list[TrainScene]):
-        """(per-scene detection dicts {obj_ids, scores, poses (model->world)}, seconds, batch)."""
+    def detect(self, scenes: list[TrainScene], stage_seconds: dict | None = None):
+        """(per-scene detection dicts {obj_ids, scores, poses (model->world)}, seconds, batch).
+
+        stage_seconds: a dict that, when given, receives the seconds of each stage of the batch:
+        fusion (fusion and voxelisation), forward (the network), decoding (votes, DBSCAN,
+        aggregation) and icp; the device is synchronised between stages only then."""
         start = time.perf_counter()
         was_training = self.model.training
         self.model.eval()
+        marks = [start]
+
+        def mark():
+            if stage_seconds is not None:
+                self._sync()
+                marks.append(time.perf_counter())
+
         batch = self.batcher(scenes, train=False)
+        mark()
         with torch.autocast(self.device.type, dtype=self.autocast_dtype, enabled=self.use_autocast):
             out = self.model(batch.x)
-        det = decode(batch.x, out, self.objects, self.config.decode, [f.icp_points for f in batch.fused])
+        mark()
+        det = aggregate_votes(batch.x, out, self.objects, self.config.decode)
+        mark()
+        det = refine(det, [f.icp_points for f in batch.fused], self.objects, self.config.decode)
+        mark()
+        if stage_seconds is not None:
+            for name, t0, t1 in zip(STAGES, marks, marks[1:]):
+                stage_seconds[name] = t1 - t0
         per_scene = []
         for b in range(len(scenes)):
             d = det.of_scene(b)
             per_scene.append({"obj_ids": d.obj_ids.cpu().numpy(), "scores": d.scores.cpu().numpy(),
                               "poses": d.poses.cpu().numpy()})
-        if self.device.type == "cuda":
-            torch.cuda.synchronize(self.device)
+        self._sync()
         self.model.train(was_training)
         return per_scene, time.perf_counter() - start, (batch, out)
 

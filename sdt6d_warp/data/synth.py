@@ -37,6 +37,7 @@ from .sample import MultiViewSample, depth_to_bop, pose_to_bop
 from .sensor import SensorModel
 
 MAX_RAY = 10.0
+CLASS_MIXES = ("uniform", "every_kind")
 
 
 @dataclass(frozen=True)
@@ -105,12 +106,15 @@ class SceneGenerator:
     """Seeded generator of multi-view bin scenes on one device (see the module docstring).
 
     num_objects: parts per pile, an int or an inclusive (min, max) range.
+    class_mix: "uniform" (each part's kind drawn uniformly) or "every_kind" (each kind of the
+        library once, as far as the pile holds parts, the rest uniform; a mixed bin shows them all).
     sensor_names: names of the C cameras (default cam0..cam{C-1}); camera 0 is the reference.
     """
 
     def __init__(self, library: PartLibrary | None = None, bin_spec: BinSpec = BinSpec(), rig: CameraRig = CameraRig(),
                  sensor: SensorModel = SensorModel(), num_objects=(20, 35), device: str = "cpu",
-                 sensor_names: Sequence[str] | None = None, samples_per_part: int = 2048, keep_clean_depth: bool = False):
+                 sensor_names: Sequence[str] | None = None, samples_per_part: int = 2048, keep_clean_depth: bool = False,
+                 class_mix: str = "uniform"):
         init_warp()
         self.device = normalize_device(device)
         self.library = library if library is not None else PartLibrary()
@@ -119,6 +123,9 @@ class SceneGenerator:
         if not 1 <= int(lo) <= int(hi):
             raise ValueError(f"num_objects must be >= 1 (or a (min, max) range), got {num_objects}")
         self.num_objects = (int(lo), int(hi))
+        if class_mix not in CLASS_MIXES:
+            raise ValueError(f"class_mix must be one of {list(CLASS_MIXES)}, got {class_mix!r}")
+        self.class_mix = class_mix
         names = list(sensor_names) if sensor_names is not None else [f"cam{c}" for c in range(rig.num_cameras)]
         if len(names) != rig.num_cameras or len(set(names)) != len(names):
             raise ValueError(f"sensor_names must be {rig.num_cameras} distinct names, got {names}")
@@ -133,6 +140,14 @@ class SceneGenerator:
         self._class_faces = [p.faces.astype(np.int32) for p in self.library]
         self._bin_points = wp.array(self.piles.bin_vertices.astype(np.float32), dtype=wp.vec3, device=dev)
         self._bin_faces = self.piles.bin_faces.astype(np.int32)
+
+    def _classes(self, n: int, rng: np.random.Generator):
+        """Library indices of the n parts, or None for the pile builder's uniform draw."""
+        if self.class_mix == "uniform":
+            return None
+        kinds = len(self.library)
+        first = rng.permutation(kinds)[:min(n, kinds)]
+        return rng.permutation(np.concatenate([first, rng.integers(0, kinds, size=n - len(first))]))
 
     def _scene_mesh(self, pile: Pile) -> MeshScene:
         dev = self.device
@@ -159,7 +174,7 @@ class SceneGenerator:
         """Scene `scene_index` of the stream seeded by `seed` (same arguments, same scene)."""
         rng = np.random.default_rng([int(seed), int(scene_index)])
         n = int(num_objects) if num_objects is not None else int(rng.integers(self.num_objects[0], self.num_objects[1] + 1))
-        pile = self.piles.build(n, rng)
+        pile = self.piles.build(n, rng, self._classes(n, rng))
         scene, R, t = self._scene_mesh(pile)
         Ks, Ts, sizes = self.rig.sample(rng)
         views = raycast_views(scene, Ks, Ts, sizes, max_distance=MAX_RAY)

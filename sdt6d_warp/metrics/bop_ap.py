@@ -42,7 +42,7 @@ from .._arrays import to_numpy
 from .pose_error import DEFAULT_CHUNK_ELEMS, mspd_batch, mssd_batch, pick_device
 from .results_io import PoseEstimate
 
-__all__ = ["EvalModel", "GTInstance", "ImageGT", "ErrorType", "BOP24_ERROR_TYPES", "coco_interpolated_ap",
+__all__ = ["EvalModel", "GTInstance", "ImageGT", "GTMatch", "ErrorType", "BOP24_ERROR_TYPES", "coco_interpolated_ap",
            "keep_top_estimates_per_image", "greedy_match", "detection_ap", "evaluate_bop24",
            "IPD_EXCLUDED_OBJ_IDS", "VISIB_GT_MIN", "MAX_ESTIMATES_PER_IMAGE"]
 
@@ -218,6 +218,7 @@ class _Group:
     """The estimates of one object in one image against that image's GT of the object."""
     key: tuple
     obj_id: int
+    gt_index: np.ndarray       # the GT's positions in its image's instances
     est_index: np.ndarray      # indices into the kept estimate list, decreasing score
     scores: np.ndarray
     gt_visib: np.ndarray
@@ -250,7 +251,8 @@ def evaluate_bop24(estimates: Iterable[PoseEstimate], gt: Mapping[tuple, ImageGT
                    mm_per_unit: float = 1000.0, exclude_obj_ids: Iterable[int] = (),
                    max_estimates_per_image: int | None = MAX_ESTIMATES_PER_IMAGE, visib_gt_min: float = VISIB_GT_MIN,
                    error_types: Sequence[ErrorType] = BOP24_ERROR_TYPES, device=None,
-                   dtype: torch.dtype = torch.float64, chunk_elems: int | None = DEFAULT_CHUNK_ELEMS) -> dict:
+                   dtype: torch.dtype = torch.float64, chunk_elems: int | None = DEFAULT_CHUNK_ELEMS,
+                   gt_matches: bool = False) -> dict:
     """BOP24 detection scores of `estimates` against `gt` ({(scene_id, im_id): ImageGT}).
 
     `gt` order is the toolkit's target order (it only decides ties in score between images).
@@ -261,6 +263,11 @@ def evaluate_bop24(estimates: Iterable[PoseEstimate], gt: Mapping[tuple, ImageGT
     image (-1 when some estimate has none). A mean over no object is nan. The errors are computed
     where the inputs live (CPU for numpy; the device of torch model points or poses), or on
     `device` when given.
+
+    gt_matches: also return, under "gt_matches", one GTMatch per GT instance (sorted by scene,
+    image and the GT's index in the image):
+    whether an estimate was matched to it at each threshold of each error type, whatever its
+    visibility (recall against visibility is drawn from these).
     """
     estimates = list(estimates)
     excluded = {int(o) for o in exclude_obj_ids}
@@ -305,7 +312,9 @@ def evaluate_bop24(estimates: Iterable[PoseEstimate], gt: Mapping[tuple, ImageGT
             num_gt[obj_id] = num_gt.get(obj_id, 0) + int(np.sum(visib >= visib_gt_min))
             idx = np.array(im_objs.get(obj_id, []), dtype=np.int64)
             scored += idx.size
-            grp = _Group(key, obj_id, idx, np.array([kept[i].score for i in idx], dtype=np.float64), visib, int(image.width))
+            gt_index = np.array([k for k, g in enumerate(image.instances) if int(g.obj_id) == obj_id], dtype=np.int64)
+            grp = _Group(key, obj_id, gt_index, idx, np.array([kept[i].score for i in idx], dtype=np.float64), visib,
+                         int(image.width))
             groups.append(grp)
             if idx.size:
                 p = pairs.setdefault(obj_id, {"Re": [], "te": [], "Rg": [], "tg": [], "K": [], "slots": []})
@@ -339,14 +348,17 @@ def evaluate_bop24(estimates: Iterable[PoseEstimate], gt: Mapping[tuple, ImageGT
     # matching and AP per error type, object and threshold
     objects = sorted(num_gt)
     per_threshold: dict = {}
+    found: dict = {}  # (group index, error name) -> (T, G) bool: GT matched at each threshold
     for et in error_types:
         th = np.asarray(et.thresholds, dtype=np.float64)
         obj_scores = {o: [] for o in objects}
         obj_status = {o: [] for o in objects}
-        for grp in groups:
+        for gi, grp in enumerate(groups):
             if grp.est_index.size == 0:
                 continue
             match = greedy_match(_normalized(grp, et, models[grp.obj_id], mm_per_unit), th)     # (T, E)
+            if gt_matches:
+                found[gi, et.name] = (match[:, :, None] == np.arange(grp.gt_visib.size)[None, None, :]).any(axis=1)
             visible = grp.gt_visib >= visib_gt_min
             status = np.where(match < 0, 0, np.where(visible[np.maximum(match, 0)], 1, -1))
             obj_scores[grp.obj_id].append(grp.scores)
@@ -395,6 +407,31 @@ def evaluate_bop24(estimates: Iterable[PoseEstimate], gt: Mapping[tuple, ImageGT
         "visib_gt_min": float(visib_gt_min),
         "max_estimates_per_image": max_estimates_per_image,
     })
+    if gt_matches:
+        out["gt_matches"] = _gt_matches(groups, found, error_types)
+    return out
+
+
+@dataclass
+class GTMatch:
+    """One GT instance of an image and whether an estimate was matched to it: found[error name]
+    is (T,) bool over that error type's thresholds."""
+    scene_id: int
+    im_id: int
+    gt_index: int
+    obj_id: int
+    visib_fract: float
+    found: dict
+
+
+def _gt_matches(groups: list, found: dict, error_types: Sequence[ErrorType]) -> list:
+    out = []
+    for gi, grp in enumerate(groups):
+        for b, k in enumerate(grp.gt_index):
+            hits = {et.name: (found[gi, et.name][:, b] if (gi, et.name) in found
+                              else np.zeros(len(et.thresholds), dtype=bool)) for et in error_types}
+            out.append(GTMatch(int(grp.key[0]), int(grp.key[1]), int(k), grp.obj_id, float(grp.gt_visib[b]), hits))
+    out.sort(key=lambda m: (m.scene_id, m.im_id, m.gt_index))
     return out
 
 

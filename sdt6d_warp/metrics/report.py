@@ -3,13 +3,15 @@
 `bop_table` prints the IPD layout: one column per object id, rows MSPD, MSSD, MSSDmm (per-object
 AP), then a line with AP, AP25 and AP25mm. `add_family_table` prints the MV-YCB layout: one row
 per method or class with ADD-S AUC, ADD-(S) AUC, ADD-S < 2 and ADD-(S) < 2 (percent).
+`object_table` prints the per-object layout of the paper's Table 2: one row per object with AP
+(the mean of its MSSD and MSPD APs), AP_MSSD and AP_MSPD, then AP_MSSD_mm and the counted GT.
 """
 from __future__ import annotations
 
 import math
 from typing import Mapping
 
-__all__ = ["bop_table", "add_family_table"]
+__all__ = ["bop_table", "object_table", "add_family_table"]
 
 
 def _fmt(v, digits: int) -> str:
@@ -34,6 +36,28 @@ def bop_table(scores: Mapping, digits: int = 3, include_excluded: bool = False) 
     if excluded:
         rows.append("excluded objects: " + ", ".join(str(o) for o in excluded))
     return "\n".join(rows)
+
+
+def object_table(per_object: Mapping, names: Mapping | None = None, digits: int = 3) -> str:
+    """One row per object of `evaluate_bop24`'s per_object (or rows that already hold "AP" and
+    "name"), objects in id order; `names` {obj_id: name} labels the rows."""
+    names = {str(k): v for k, v in (names or {}).items()}
+    rows = []
+    for obj in sorted(per_object, key=int):
+        r = per_object[obj]
+        ap = r.get("AP")
+        if ap is None and r.get("AP_MSSD") is not None and r.get("AP_MSPD") is not None:
+            ap = 0.5 * (r["AP_MSSD"] + r["AP_MSPD"])
+        label = f"{obj} {r.get('name') or names.get(str(obj), '')}".strip()
+        rows.append((label, ap, r.get("AP_MSSD"), r.get("AP_MSPD"), r.get("AP_MSSD_mm"), r.get("num_gt")))
+    width = max([len("Object")] + [len(r[0]) for r in rows])
+    cols = ("AP", "AP_MSSD", "AP_MSPD", "AP_MSSDmm", "GT")
+    head = "Object".ljust(width) + "".join(c.rjust(11) for c in cols)
+    out = [head, "-" * len(head)]
+    for label, *values in rows:
+        cells = [_fmt(v, digits).rjust(11) for v in values[:4]] + [str(values[4] if values[4] is not None else "-").rjust(11)]
+        out.append(label.ljust(width) + "".join(cells))
+    return "\n".join(out)
 
 
 def add_family_table(rows: Mapping[str, Mapping], digits: int = 1) -> str:
