@@ -223,6 +223,26 @@ def _font(size: int):
         return ImageFont.load_default()
 
 
+def place_labels(anchors, sizes, bounds, step: int = 3, tries: int = 12) -> list:
+    """Top-left corners of label boxes: each centred above its anchor (x, y), moved up or down in
+    steps of a third of its height until it overlaps no box placed before it (the last try is
+    kept when every one overlaps). sizes: (w, h) per label; bounds: (W, H) of the panel."""
+    placed, out = [], []
+    W, H = bounds
+    for (x, y), (w, h) in zip(anchors, sizes):
+        x0 = int(min(max(x - w // 2, 0), max(W - w, 0)))
+        box = None
+        for k in range(tries):
+            dy = (k + 1) // 2 * (h // step + 1) * (-1 if k % 2 else 1)
+            y0 = int(min(max(y - h - 2 + dy, 0), max(H - h, 0)))
+            box = (x0, y0, x0 + w, y0 + h)
+            if not any(box[0] < b[2] and b[0] < box[2] and box[1] < b[3] and b[1] < box[3] for b in placed):
+                break
+        placed.append(box)
+        out.append(box[:2])
+    return out
+
+
 def _text(draw, xy, text, font, fill, shadow=(0, 0, 0)):
     x, y = xy
     draw.text((x + 1, y + 1), text, font=font, fill=shadow)
@@ -262,11 +282,20 @@ def overlay_image(depth: np.ndarray, K: np.ndarray, T_w2c: np.ndarray, estimates
     for p, (items, name) in enumerate(((estimates, panel_titles[0]), (ground_truth, panel_titles[1]))):
         rgb, anchors = draw_poses(background, items, depth_panel, K_panel, T_w2c, visible_tolerance)
         x_off = margin + p * (pw + gap)
-        canvas.paste(Image.fromarray(rgb), (x_off, top))
         _text(draw, (x_off, title_h + 3), name, font, (225, 225, 225))
-        for x, y, label, colour in anchors:
-            if label:
-                _text(draw, (x_off + x - 4 * len(label), top + max(y - 14, 0)), label, small, tuple(colour))
+        # labels on dark, half-transparent boxes, moved apart where they would overlap
+        anchors = [a for a in anchors if a[2]]
+        sizes = [(b[2] - b[0] + 4, b[3] - b[1] + 3) for b in (draw.textbbox((0, 0), a[2], font=small) for a in anchors)]
+        panel = Image.fromarray(rgb).convert("RGBA")
+        boxes = Image.new("RGBA", panel.size, (0, 0, 0, 0))
+        box_draw = ImageDraw.Draw(boxes)
+        corners = place_labels([(x, y) for x, y, _, _ in anchors], sizes, panel.size)
+        for (x, y), (w, h) in zip(corners, sizes):
+            box_draw.rectangle([x, y, x + w - 1, y + h - 1], fill=(0, 0, 0, 150))
+        panel = Image.alpha_composite(panel, boxes).convert("RGB")
+        canvas.paste(panel, (x_off, top))
+        for (x, y), (_, _, label, colour) in zip(corners, anchors):
+            draw.text((x_off + x + 2, top + y), label, font=small, fill=tuple(colour))
     for k, line in enumerate(legend_lines):
         _text(draw, (margin, top + ph + 6 + 17 * k), line, small, (200, 200, 200))
     return canvas

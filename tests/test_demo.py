@@ -47,8 +47,12 @@ def test_demo_writes_every_output(demo_run):
     rc, out, printed = demo_run
     assert rc == 0
     assert "stand-in" in printed and "STAND-IN" in printed  # the fallback says what it is
-    for word in ("AP", "AP25", "AP25mm", "Metrics", "MSSD", "times:"):
+    for word in ("AP", "AP25", "AP25mm", "Metrics", "MSSD", "times:", "AP_MSSD", "AP_MSPD"):
         assert word in printed
+    # the per-object table names every part of tiny.yaml, and every bin of the typical level holds all three
+    table = printed[printed.index("Object"):]
+    for row in ("1 angle_bracket", "4 hex_nut", "5 spur_gear"):
+        assert row in table
     for name in OUTPUTS + ("fallback_model.pt",):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
     assert not [p for p in out.rglob("*") if p.name.startswith(".")]  # no temporary files left behind
@@ -192,6 +196,21 @@ def test_overlay_draws_correct_green_and_wrong_red():
     left, right = rgb[:, :410], rgb[:, 410:]
     for half in (left, right):  # three found in green, the fourth in red: outlines at full colour
         assert (np.abs(half - GREEN).sum(-1) == 0).sum() > 3 * (np.abs(half - RED).sum(-1) == 0).sum() > 0
+
+
+def test_labels_are_moved_apart_where_they_would_overlap():
+    from sdt6d_warp.overlay import place_labels
+
+    sizes = [(60, 14)] * 4
+    corners = place_labels([(100, 100)] * 3 + [(300, 100)], sizes, (640, 400))
+    boxes = [(x, y, x + w, y + h) for (x, y), (w, h) in zip(corners, sizes)]
+    for i in range(4):
+        for j in range(i):
+            a, b = boxes[i], boxes[j]
+            assert not (a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]), (i, j)
+    assert corners[3] == (270, 100 - 14 - 2)  # alone: centred just above its anchor
+    assert all(0 <= x <= 640 - 60 and 0 <= y <= 400 - 14 for x, y in corners)
+    assert place_labels([(5, 3)], [(60, 14)], (640, 400)) == [(0, 0)]  # kept inside the panel
 
 
 def test_scene_builders_live_in_the_data_package():
