@@ -13,7 +13,7 @@ For each level of `suite_levels` (sparse, typical, full) in the checkpoint's rig
    (metrics.visibility_recall).
 The report (a dict; `suite_report` writes it as JSON with the recall curve as a PNG beside it)
 holds per level AP (BOP24), AP25 (AP_MSSD), AP25mm, the per-object table (AP, AP_MSSD, AP_MSPD,
-AP_MSSD_mm, GT count), the recall curve, seconds per scene by stage (median and mean) and the
+AP_MSSD_mm, GT count, recall by visible fraction), the recall curve, seconds per scene by stage (median and mean) and the
 peak memory, with the device named by the caller.
 
 Peak memory: on CUDA the largest allocation torch held during the level
@@ -145,19 +145,21 @@ def level_report(scores: dict, seconds: dict, memory: dict, names: dict, level, 
     from .metrics.visibility_recall import recall_by_visibility
 
     per_object = {}
+    matches = scores["gt_matches"]
     for obj_id, row in sorted(scores["per_object"].items(), key=lambda kv: int(kv[0])):
         pair = (row["AP_MSSD"], row["AP_MSPD"])
         per_object[str(obj_id)] = {
             "name": names.get(int(obj_id), str(obj_id)), "AP": float(np.mean(pair)) if row["num_gt"] else None,
             "AP_MSSD": row["AP_MSSD"], "AP_MSPD": row["AP_MSPD"], "AP_MSSD_mm": row["AP_MSSD_mm"],
-            "num_gt": row["num_gt"]}
+            "num_gt": row["num_gt"],
+            "recall_by_visibility": recall_by_visibility([m for m in matches if m.obj_id == int(obj_id)])}
     parts = np.asarray(parts_per_bin)
     return {
         "level": level.to_dict(), "bins": bins,
         "parts_per_bin": {"min": int(parts.min()), "max": int(parts.max()), "mean": float(parts.mean())},
         **{k: scores[k] for k in ("AP", "AP25", "AP25mm", "AP_MSSD", "AP_MSPD", "AP_MSSD_mm")},
         "per_object": per_object,
-        "recall_by_visibility": recall_by_visibility(scores["gt_matches"]),
+        "recall_by_visibility": recall_by_visibility(matches),
         "seconds_per_scene": {name: {"median": float(np.median(v)), "mean": float(np.mean(v))}
                               for name, v in seconds.items()},
         "peak_memory": memory,

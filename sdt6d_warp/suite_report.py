@@ -91,6 +91,13 @@ def format_report(report: dict) -> str:
         lines.append(f"recall at MSSD < {r['threshold']:g} x diameter by visible fraction (reference view):")
         lines.append("  " + " ".join(f"{edges[k]:.1f}-{edges[k + 1]:.1f}".rjust(9) for k in range(len(edges) - 1)))
         lines.append("  " + " ".join(f"{_f(v, 2)} ({n})".rjust(9) for v, n in zip(r["recall"], r["num_gt"])))
+        width = max(len(f"{o} {row['name']}") for o, row in lv["per_object"].items())
+        for obj in sorted(lv["per_object"], key=int):
+            row = lv["per_object"][obj]
+            ro = row.get("recall_by_visibility")
+            if ro:
+                lines.append("  " + " ".join(f"{_f(v, 2)} ({n})".rjust(9) for v, n in zip(ro["recall"], ro["num_gt"]))
+                             + f"  {obj} {row['name']}".ljust(width + 2))
         sec = lv["seconds_per_scene"]
         lines.append("seconds per scene (median): " + ", ".join(f"{k} {sec[k]['median']:.3f}" for k in STAGES if k in sec))
         lines.append(f"peak memory: {_memory_text(lv['peak_memory'])}")

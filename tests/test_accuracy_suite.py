@@ -70,6 +70,10 @@ def test_report_is_complete(suite_run):
         # the curve bins every GT of the reference views once, in ten bins of 0.1
         r = lv["recall_by_visibility"]
         assert len(r["bin_edges"]) == 11 and sum(r["num_gt"]) == sum(counts)
+        # the objects' curves split the level's
+        per_object = [row["recall_by_visibility"] for row in lv["per_object"].values()]
+        assert np.sum([o["num_gt"] for o in per_object], 0).tolist() == r["num_gt"]
+        assert np.sum([o["found"] for o in per_object], 0).tolist() == r["found"]
         for k, sec in lv["seconds_per_scene"].items():
             assert sec["median"] > 0 and sec["mean"] > 0, k
         stages = sum(lv["seconds_per_scene"][k]["mean"] for k in ("fusion", "forward", "decoding", "icp"))
