@@ -51,3 +51,32 @@ def test_pile_is_deterministic(device):
     np.testing.assert_array_equal(a.obj_ids, b.obj_ids)
     c = builder.build(6, np.random.default_rng(4))
     assert not np.array_equal(a.poses_m2w, c.poses_m2w)
+
+
+def _tilt_from_stable_deg(part, R):
+    """Degrees between world up (in the model frame) and the nearest up of the part's stable
+    poses on a plane, from trimesh directly (the reference the builder's poses are drawn from)."""
+    import trimesh
+
+    transforms, _ = trimesh.poses.compute_stable_poses(trimesh.Trimesh(part.vertices, part.faces, process=False))
+    ups = np.asarray(transforms)[:, 2, :3]  # each stable pose's up in the model frame: S^T z
+    up = R.T @ np.array([0.0, 0.0, 1.0])
+    return np.degrees(np.arccos(np.clip(ups @ up, -1, 1))).min()
+
+
+def test_random_orientation_share_is_the_share_of_kept_parts():
+    # half the parts get random orientations for all their candidates: about half end up far from
+    # any resting pose. (Drawn per candidate, the random candidates lost to the flat ones beside
+    # them and almost no kept part was random.)
+    from sdt6d_warp.data.parts import PartLibrary
+
+    lib = PartLibrary(["angle_bracket", "u_bolt", "elbow_fitting"])
+    builder = PileBuilder(lib, samples_per_part=256, random_orientation_share=0.5, max_tilt_deg=5.0)
+    tilted = []
+    for seed in range(3):
+        pile = builder.build(16, np.random.default_rng(seed))
+        tilted += [_tilt_from_stable_deg(lib.parts[k], T[:3, :3]) > 10.0 for k, T in zip(pile.class_index, pile.poses_m2w)]
+    assert 0.25 < np.mean(tilted) < 0.65, np.mean(tilted)
+    flat = PileBuilder(lib, samples_per_part=256, random_orientation_share=0.0, max_tilt_deg=5.0)
+    pile = flat.build(16, np.random.default_rng(0))
+    assert max(_tilt_from_stable_deg(lib.parts[k], T[:3, :3]) for k, T in zip(pile.class_index, pile.poses_m2w)) < 5.5

@@ -129,8 +129,8 @@ class PileBuilder:
     """Drops parts of a `PartLibrary` into a bin on one device; reusable for many piles.
 
     samples_per_part: surface samples per part used for contact (vertices and sharp edges first).
-    random_orientation_share: fraction of parts given a uniformly random orientation instead of
-        a tilted stable pose.
+    random_orientation_share: fraction of parts given uniformly random orientations (for all of
+        their candidates) instead of tilted stable poses.
     heap_share: fraction of parts dropped at a normally distributed xy around the bin centre
         (the rest uniformly over the floor), so that piles heap up.
     candidates: poses tried per part in the same launch; the one that ends lowest is kept, the
@@ -180,10 +180,13 @@ class PileBuilder:
     def class_mesh(self, k: int) -> wp.Mesh:
         return self._meshes[k]
 
-    def _orientations(self, rng, class_index):
+    def _orientations(self, rng, class_index, candidates: int = 1):
+        """Rotations of the candidates (`candidates` in a row per part). Whether a part gets random
+        orientations is drawn per part, for all its candidates: drawn per candidate, the random
+        ones nearly always ended higher than a flat one beside them and were never kept."""
         n = len(class_index)
         R = np.empty((n, 3, 3))
-        random = rng.random(n) < self.random_orientation_share
+        random = np.repeat(rng.random(n // candidates) < self.random_orientation_share, candidates)
         R[random] = _random_rotations(rng, int(random.sum()))
         yaw = rng.uniform(0, 2 * np.pi, n)
         tilt_axis = np.c_[rng.normal(size=(n, 2)), np.zeros(n)]
@@ -207,7 +210,7 @@ class PileBuilder:
             raise ValueError(f"class_index must be {n} indices into the library of {len(self.library)} parts")
         K = self.candidates
         cand_class = np.repeat(class_index, K)
-        R = self._orientations(rng, cand_class)
+        R = self._orientations(rng, cand_class, K)
         L, W = self.bin_spec.inner_size
         margin = 1e-4
         t = np.empty((n * K, 3))

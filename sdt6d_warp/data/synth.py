@@ -92,6 +92,15 @@ class CameraRig:
         return Ks, Ts, sizes
 
 
+def draw_classes(class_mix: str, kinds: int, n: int, rng: np.random.Generator):
+    """Library indices of a pile's n parts under `class_mix` (see SceneGenerator), or None for
+    "uniform": the pile builder then draws them (so uniform piles keep their stream)."""
+    if class_mix == "uniform":
+        return None
+    first = rng.permutation(kinds)[:min(n, kinds)]
+    return rng.permutation(np.concatenate([first, rng.integers(0, kinds, size=n - len(first))]))
+
+
 @dataclass
 class SynthScene:
     """One generated scene: the sample, its pile, and BOP scene_gt_info fields per (GT, view)."""
@@ -141,14 +150,6 @@ class SceneGenerator:
         self._bin_points = wp.array(self.piles.bin_vertices.astype(np.float32), dtype=wp.vec3, device=dev)
         self._bin_faces = self.piles.bin_faces.astype(np.int32)
 
-    def _classes(self, n: int, rng: np.random.Generator):
-        """Library indices of the n parts, or None for the pile builder's uniform draw."""
-        if self.class_mix == "uniform":
-            return None
-        kinds = len(self.library)
-        first = rng.permutation(kinds)[:min(n, kinds)]
-        return rng.permutation(np.concatenate([first, rng.integers(0, kinds, size=n - len(first))]))
-
     def _scene_mesh(self, pile: Pile) -> MeshScene:
         dev = self.device
         cls = pile.class_index
@@ -174,7 +175,7 @@ class SceneGenerator:
         """Scene `scene_index` of the stream seeded by `seed` (same arguments, same scene)."""
         rng = np.random.default_rng([int(seed), int(scene_index)])
         n = int(num_objects) if num_objects is not None else int(rng.integers(self.num_objects[0], self.num_objects[1] + 1))
-        pile = self.piles.build(n, rng, self._classes(n, rng))
+        pile = self.piles.build(n, rng, draw_classes(self.class_mix, len(self.library), n, rng))
         scene, R, t = self._scene_mesh(pile)
         Ks, Ts, sizes = self.rig.sample(rng)
         views = raycast_views(scene, Ks, Ts, sizes, max_distance=MAX_RAY)
