@@ -33,7 +33,7 @@ from _common import device_name
 
 
 def parse_args(argv=None):
-    from sdt6d_warp.demo import PRETRAINED
+    from sdt6d_warp.shipped import PRETRAINED
     from sdt6d_warp.suite_levels import DEFAULT_BINS, LEVELS
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

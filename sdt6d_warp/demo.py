@@ -35,7 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-PRETRAINED = Path(__file__).resolve().parent / "pretrained" / "demo.pt"
+from .shipped import PRETRAINED
+
 DEFAULT_SEED = 4242  # the held-out scenes; the shipped configs train on seed 0 and validate on 1000
 DEMO_LEVEL = "typical"  # the accuracy suite's level the demo's bins are drawn from
 FALLBACK_STEPS = 300  # the stand-in's schedule: 1 RoI warm-up epoch + 2 joint epochs of 100 steps

@@ -21,7 +21,7 @@ def sdt6d_main():
 
 @pytest.fixture(scope="module")
 def suite_run(tmp_path_factory):
-    from sdt6d_warp.demo import PRETRAINED
+    from sdt6d_warp.shipped import PRETRAINED
     from sdt6d_warp.suite import run_suite
     from sdt6d_warp.suite_report import write_report
 
@@ -39,7 +39,7 @@ def _dataset(out, level):
 
 def test_report_is_complete(suite_run):
     from sdt6d_warp.train.checkpoint import load_model
-    from sdt6d_warp.demo import PRETRAINED
+    from sdt6d_warp.shipped import PRETRAINED
     from sdt6d_warp.data.parts import PartLibrary
 
     out, report, json_path, png = suite_run

@@ -83,7 +83,7 @@ def test_demo_overlay_has_two_panels_in_colour(demo_run):
     right[:, rgb.shape[1] // 2:] = True
     assert ((red | green) & right).sum() > 50  # every GT is drawn, found (green) or missed (red)
     grey = (np.abs(r - g) < 6) & (np.abs(g - b) < 6) & (r > 60)
-    assert grey.mean() > 0.2  # the shaded depth behind
+    assert grey.mean() > 0.12  # the shaded depth behind (the bin, under its 15-25 coloured parts and labels)
 
 
 def test_demo_fused_ply_lies_on_the_scene(demo_run):
