@@ -13,7 +13,8 @@ For each level of `suite_levels` (sparse, typical, full) in the checkpoint's rig
    (metrics.visibility_recall).
 The report (a dict; `suite_report` writes it as JSON with the recall curve as a PNG beside it)
 holds per level AP (BOP24), AP25 (AP_MSSD), AP25mm, the per-object table (AP, AP_MSSD, AP_MSPD,
-AP_MSSD_mm, GT count, recall by visible fraction), the recall curve, seconds per scene by stage (median and mean) and the
+AP_MSSD_mm, GT count, recall by visible fraction, why unfound GT were not found:
+metrics.failure_modes), the recall curve, seconds per scene by stage (median and mean) and the
 peak memory, with the device named by the caller.
 
 Peak memory: on CUDA the largest allocation torch held during the level
@@ -140,7 +141,19 @@ def predict_level(predictor, scenes, results_csv: Path, progress: bool = False, 
     return seconds, parts
 
 
-def level_report(scores: dict, seconds: dict, memory: dict, names: dict, level, bins: int, parts_per_bin) -> dict:
+def level_failures(root: Path, results_csv: Path, matches, obj_ids) -> dict:
+    """metrics.failure_modes of a level: why each unfound GT was not found."""
+    from .metrics.bop_eval import eval_models, image_gts, open_for_scoring
+    from .metrics.failure_modes import failure_modes
+    from .metrics.results_io import read_bop_results
+
+    dataset = open_for_scoring(root, "test")
+    return failure_modes(read_bop_results(results_csv, unit="m"), image_gts(dataset), eval_models(dataset, obj_ids),
+                         matches)
+
+
+def level_report(scores: dict, seconds: dict, memory: dict, names: dict, level, bins: int, parts_per_bin,
+                 failures: dict) -> dict:
     """The report of one level from evaluate_results_csv's scores (with gt_matches)."""
     from .metrics.visibility_recall import recall_by_visibility
 
@@ -152,7 +165,8 @@ def level_report(scores: dict, seconds: dict, memory: dict, names: dict, level, 
             "name": names.get(int(obj_id), str(obj_id)), "AP": float(np.mean(pair)) if row["num_gt"] else None,
             "AP_MSSD": row["AP_MSSD"], "AP_MSPD": row["AP_MSPD"], "AP_MSSD_mm": row["AP_MSSD_mm"],
             "num_gt": row["num_gt"],
-            "recall_by_visibility": recall_by_visibility([m for m in matches if m.obj_id == int(obj_id)])}
+            "recall_by_visibility": recall_by_visibility([m for m in matches if m.obj_id == int(obj_id)]),
+            "failures": failures.get(int(obj_id))}
     parts = np.asarray(parts_per_bin)
     return {
         "level": level.to_dict(), "bins": bins,
@@ -238,6 +252,7 @@ def run_suite(checkpoint: str | Path, out_dir: str | Path, levels=None, bins: in
         with tqdm(total=1, desc=f"{level.name}: score (BOP24)", disable=not progress, leave=False) as bar:
             scores = evaluate_results_csv(root, csv, split="test", exclude_obj_ids=d.exclude_obj_ids, gt_matches=True)
             bar.update(1)
-        report["levels"][level.name] = level_report(scores, seconds, memory, names, level, bins, parts_per_bin)
+        failures = level_failures(root, csv, scores["gt_matches"], names)
+        report["levels"][level.name] = level_report(scores, seconds, memory, names, level, bins, parts_per_bin, failures)
     report["seconds"] = time.perf_counter() - began
     return report

@@ -16,6 +16,7 @@ import math
 from pathlib import Path
 
 from ._io import atomic_write_bytes
+from .metrics.failure_modes import NEAR
 from .metrics.report import object_table
 
 LEVEL_COLOURS = {"sparse": (44, 160, 44), "typical": (31, 119, 180), "full": (214, 39, 40)}
@@ -98,10 +99,30 @@ def format_report(report: dict) -> str:
             if ro:
                 lines.append("  " + " ".join(f"{_f(v, 2)} ({n})".rjust(9) for v, n in zip(ro["recall"], ro["num_gt"]))
                              + f"  {obj} {row['name']}".ljust(width + 2))
+        lines.append(f"why counted GT were not found (an estimate within {NEAR:g} x diameter of it: of its object in a "
+                     f"wrong pose, or of another object; else missed):")
+        lines.append(failure_table(lv["per_object"]))
         sec = lv["seconds_per_scene"]
         lines.append("seconds per scene (median): " + ", ".join(f"{k} {sec[k]['median']:.3f}" for k in STAGES if k in sec))
         lines.append(f"peak memory: {_memory_text(lv['peak_memory'])}")
     return "\n".join(lines)
+
+
+def failure_table(per_object: dict) -> str:
+    """One row per object: counted GT, found, wrong pose, wrong class (and as what), missed."""
+    names = {o: row["name"] for o, row in per_object.items()}
+    width = max(len(f"{o} {n}") for o, n in names.items())
+    head = "  " + "Object".ljust(width) + "".join(c.rjust(12) for c in ("GT", "found", "wrong pose", "wrong class",
+                                                                          "missed")) + "   taken for"
+    out = [head]
+    for obj in sorted(per_object, key=int):
+        f = per_object[obj].get("failures")
+        if not f:
+            continue
+        taken = ", ".join(f"{names.get(str(k), k)} {v}" for k, v in sorted(f["taken_for"].items(), key=lambda kv: -kv[1]))
+        out.append("  " + f"{obj} {names[obj]}".ljust(width) + "".join(
+            str(f[k]).rjust(12) for k in ("num_gt", "found", "wrong_pose", "wrong_class", "missed")) + "   " + taken)
+    return "\n".join(out)
 
 
 def compare_reports(a: dict, b: dict, label_a: str = "A", label_b: str = "B") -> str:

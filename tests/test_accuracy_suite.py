@@ -151,6 +151,49 @@ def test_levels_hold_every_kind_and_the_full_bins_stack(suite_run):
     assert np.mean(above) > 1 / 3, np.mean(above)
 
 
+def test_failure_modes_split_every_counted_gt(suite_run):
+    out, report, _, _ = suite_run
+    for name, lv in report["levels"].items():
+        r = lv["recall_by_visibility"]
+        found_counted = sum(f for f, lo in zip(r["found"], r["bin_edges"]) if lo >= 0.1 - 1e-9)
+        assert sum(row["failures"]["found"] for row in lv["per_object"].values()) == found_counted
+        for obj, row in lv["per_object"].items():
+            f = row["failures"]
+            assert f["num_gt"] == row["num_gt"]
+            assert f["found"] + f["wrong_pose"] + f["wrong_class"] + f["missed"] == f["num_gt"]
+            assert sum(f["taken_for"].values()) == f["wrong_class"] and int(obj) not in f["taken_for"]
+
+
+def test_failure_modes_tell_pose_class_and_miss_apart():
+    from sdt6d_warp.data.parts import PartLibrary
+    from sdt6d_warp.data.symmetry import rotation_about_axis
+    from sdt6d_warp.metrics.bop_ap import GTInstance, ImageGT, evaluate_bop24
+    from sdt6d_warp.metrics.failure_modes import failure_modes
+    from sdt6d_warp.metrics.results_io import PoseEstimate
+    from sdt6d_warp.metrics.sample_eval import eval_models_of_parts
+
+    lib = PartLibrary(["angle_bracket", "u_bolt"])
+    models = eval_models_of_parts(lib.parts)
+    bracket, bolt = (p.obj_id for p in lib.parts)
+    K = np.array([[500.0, 0, 320], [0, 500, 240], [0, 0, 1]])
+    at = lambda x: np.array([x, 0.0, 0.6])  # noqa: E731
+    centre = {o: m.pts.mean(0) for o, m in models.items()}  # where failure_modes places a model
+    # four brackets in a row, 0.1 m apart (centres 0.1 m apart), and one only 5 % visible
+    gts = [GTInstance(bracket, np.eye(3), at(0.1 * i), 1.0) for i in range(4)] + [GTInstance(bracket, np.eye(3), at(0.5), 0.05)]
+    image = ImageGT(gts, K, 640)
+    turned = rotation_about_axis(np.pi / 2, [1, 0, 0])  # not a symmetry of the bracket
+    aimed = lambda obj, R, i, miss=0.0: at(0.1 * i) + centre[bracket] - R @ centre[obj] + miss  # noqa: E731
+    est = [PoseEstimate(0, 0, bracket, 0.9, np.eye(3), aimed(bracket, np.eye(3), 0)),  # GT 0 found
+           PoseEstimate(0, 0, bracket, 0.8, turned, aimed(bracket, turned, 1)),        # GT 1: right object, wrong pose
+           PoseEstimate(0, 0, bolt, 0.7, np.eye(3), aimed(bolt, np.eye(3), 2, 0.004))]  # GT 2: taken for a U-bolt
+    # GT 3: nothing near it
+    scores = evaluate_bop24(est, {(0, 0): image}, models, gt_matches=True)
+    f = failure_modes(est, {(0, 0): image}, models, scores["gt_matches"])
+    assert set(f) == {bracket}  # only objects with counted GT; GT 4 (5 % visible) is not counted
+    assert f[bracket] == {"num_gt": 4, "found": 1, "wrong_pose": 1, "wrong_class": 1, "missed": 1,
+                          "taken_for": {bolt: 1}}
+
+
 def test_compare_prints_both_reports_side_by_side(suite_run):
     from sdt6d_warp.suite_report import compare_reports, read_report
 
