@@ -14,7 +14,8 @@ For each level of `suite_levels` (sparse, typical, full) in the checkpoint's rig
 The report (a dict; `suite_report` writes it as JSON with the recall curve as a PNG beside it)
 holds per level AP (BOP24), AP25 (AP_MSSD), AP25mm, the per-object table (AP, AP_MSSD, AP_MSPD,
 AP_MSSD_mm, GT count, recall by visible fraction, why unfound GT were not found:
-metrics.failure_modes), the recall curve, seconds per scene by stage (median and mean) and the
+metrics.failure_modes), the recall curve, recall of the parts lying on the floor and of those resting on others,
+seconds per scene by stage (median and mean) and the
 peak memory, with the device named by the caller.
 
 Peak memory: on CUDA the largest allocation torch held during the level
@@ -31,6 +32,9 @@ from pathlib import Path
 import numpy as np
 
 from .suite_levels import DEFAULT_BINS, LEVELS, SUITE_VERSION, check_held_out, level_generator
+
+
+ON_FLOOR = 0.002  # metres: a GT whose lowest point is this close to the floor lies on it
 
 
 class SuiteError(Exception):
@@ -117,16 +121,20 @@ def _peak_memory(device, reset_worked: bool) -> dict:
 # ---------------------------------------------------------------------------------------------
 # one level
 # ---------------------------------------------------------------------------------------------
-def predict_level(predictor, scenes, results_csv: Path, progress: bool = False, desc: str = "predict") -> dict:
+def predict_level(predictor, scenes, results_csv: Path, progress: bool = False, desc: str = "predict") -> tuple:
     """Detect on every group of `scenes` (a BopScenes), write the BOP CSV; returns
-    ({stage: [seconds per scene]} for fusion, forward, decoding, icp and total, [parts per bin])."""
+    ({stage: [seconds per scene]} for fusion, forward, decoding, icp and total, [parts per bin],
+    {(scene_id, GT index): height of the GT's lowest model point above the bin floor})."""
     from tqdm import tqdm
 
     from .metrics.results_io import write_bop_results
     from .metrics.sample_eval import detections_to_estimates
     from .train.predict import STAGES
 
-    estimates, parts = [], []
+    estimates, parts, heights = [], [], {}
+    objects = predictor.objects
+    points, batch = objects.surface_points.cpu().numpy().astype(np.float64), objects.surface_batch.cpu().numpy()
+    vertices = {int(o): points[batch == c] for c, o in enumerate(objects.obj_ids)}  # dense surface samples
     seconds = {name: [] for name in STAGES + ("total",)}
     for i in tqdm(range(len(scenes)), desc=desc, unit="bin", disable=not progress, leave=False):
         scene = scenes[i]
@@ -137,8 +145,10 @@ def predict_level(predictor, scenes, results_csv: Path, progress: bool = False, 
             seconds[name].append(stages[name])
         seconds["total"].append(total)
         parts.append(scene.sample.num_objects)
+        for g, (obj, pose) in enumerate(zip(scene.sample.obj_ids, scene.sample.poses_m2w)):
+            heights[int(scene.sample.scene_id), g] = float((vertices[int(obj)] @ pose[2, :3] + pose[2, 3]).min())
     write_bop_results(results_csv, estimates, unit="m")
-    return seconds, parts
+    return seconds, parts, heights
 
 
 def level_failures(root: Path, results_csv: Path, matches, obj_ids) -> dict:
@@ -152,8 +162,23 @@ def level_failures(root: Path, results_csv: Path, matches, obj_ids) -> dict:
                          matches)
 
 
+def recall_by_support(matches, heights: dict, on_floor: float = ON_FLOOR) -> dict:
+    """Recall at MSSD < 0.2 x diameter of the counted GT (visib_fract >= 0.1) lying on the bin
+    floor (lowest point within `on_floor` metres of it) and of those resting on other parts."""
+    from .metrics.bop_ap import VISIB_GT_MIN
+    from .metrics.visibility_recall import DEFAULT_THRESHOLD, threshold_index
+
+    k = threshold_index("mssd", DEFAULT_THRESHOLD)
+    out = {}
+    for where in ("floor", "parts"):
+        hits = [bool(m.found["mssd"][k]) for m in matches if m.visib_fract >= VISIB_GT_MIN
+                and (heights[m.scene_id, m.gt_index] < on_floor) == (where == "floor")]
+        out[where] = {"num_gt": len(hits), "found": int(sum(hits)), "recall": float(np.mean(hits)) if hits else None}
+    return out
+
+
 def level_report(scores: dict, seconds: dict, memory: dict, names: dict, level, bins: int, parts_per_bin,
-                 failures: dict) -> dict:
+                 failures: dict, heights: dict) -> dict:
     """The report of one level from evaluate_results_csv's scores (with gt_matches)."""
     from .metrics.visibility_recall import recall_by_visibility
 
@@ -166,6 +191,7 @@ def level_report(scores: dict, seconds: dict, memory: dict, names: dict, level, 
             "AP_MSSD": row["AP_MSSD"], "AP_MSPD": row["AP_MSPD"], "AP_MSSD_mm": row["AP_MSSD_mm"],
             "num_gt": row["num_gt"],
             "recall_by_visibility": recall_by_visibility([m for m in matches if m.obj_id == int(obj_id)]),
+            "recall_by_support": recall_by_support([m for m in matches if m.obj_id == int(obj_id)], heights),
             "failures": failures.get(int(obj_id))}
     parts = np.asarray(parts_per_bin)
     return {
@@ -174,6 +200,7 @@ def level_report(scores: dict, seconds: dict, memory: dict, names: dict, level, 
         **{k: scores[k] for k in ("AP", "AP25", "AP25mm", "AP_MSSD", "AP_MSPD", "AP_MSSD_mm")},
         "per_object": per_object,
         "recall_by_visibility": recall_by_visibility(matches),
+        "recall_by_support": recall_by_support(matches, heights),
         "seconds_per_scene": {name: {"median": float(np.median(v)), "mean": float(np.mean(v))}
                               for name, v in seconds.items()},
         "peak_memory": memory,
@@ -247,12 +274,13 @@ def run_suite(checkpoint: str | Path, out_dir: str | Path, levels=None, bins: in
         reset = _reset_peak_memory(dev)
         csv = out / "results" / f"{level.name}.csv"
         csv.parent.mkdir(parents=True, exist_ok=True)
-        seconds, parts_per_bin = predict_level(predictor, scenes, csv, progress, desc=f"{level.name}: fuse + predict")
+        seconds, parts_per_bin, heights = predict_level(predictor, scenes, csv, progress, desc=f"{level.name}: fuse + predict")
         memory = _peak_memory(dev, reset)
         with tqdm(total=1, desc=f"{level.name}: score (BOP24)", disable=not progress, leave=False) as bar:
             scores = evaluate_results_csv(root, csv, split="test", exclude_obj_ids=d.exclude_obj_ids, gt_matches=True)
             bar.update(1)
         failures = level_failures(root, csv, scores["gt_matches"], names)
-        report["levels"][level.name] = level_report(scores, seconds, memory, names, level, bins, parts_per_bin, failures)
+        report["levels"][level.name] = level_report(scores, seconds, memory, names, level, bins, parts_per_bin, failures,
+                                                    heights)
     report["seconds"] = time.perf_counter() - began
     return report

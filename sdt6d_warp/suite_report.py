@@ -99,6 +99,12 @@ def format_report(report: dict) -> str:
             if ro:
                 lines.append("  " + " ".join(f"{_f(v, 2)} ({n})".rjust(9) for v, n in zip(ro["recall"], ro["num_gt"]))
                              + f"  {obj} {row['name']}".ljust(width + 2))
+        rs = lv["recall_by_support"]
+        lines.append("recall of counted GT lying on the floor / resting on other parts: "
+                     + " / ".join(f"{_f(rs[w]['recall'], 2)} ({rs[w]['num_gt']})" for w in ("floor", "parts"))
+                     + "; by object: " + ", ".join(
+                         f"{row['name']} " + "/".join(_f(row["recall_by_support"][w]["recall"], 2) for w in ("floor", "parts"))
+                         for _, row in sorted(lv["per_object"].items(), key=lambda kv: int(kv[0]))))
         lines.append(f"why counted GT were not found (an estimate within {NEAR:g} x diameter of it: of its object in a "
                      f"wrong pose, or of another object; else missed):")
         lines.append(failure_table(lv["per_object"]))

@@ -142,13 +142,19 @@ def test_levels_hold_every_kind_and_the_full_bins_stack(suite_run):
         for i in range(len(dataset)):
             assert {int(o) for o in dataset[i].obj_ids} == kinds, (name, i)
     dataset = _dataset(out, "full")
-    above = []
+    above, counted = [], []
     for i in range(len(dataset)):
         s = dataset[i]
-        for obj, pose in zip(s.obj_ids, s.poses_m2w):
-            pts, _ = dataset.model(int(obj))
+        for obj, pose, visib in zip(s.obj_ids, s.poses_m2w, s.visib_fract[:, s.reference_view]):
+            pts, _ = dataset.model(int(obj))  # the mesh's vertices, read back from models/
             above.append((pts @ pose[:3, :3].T + pose[:3, 3])[:, 2].min() > 0.002)
+            counted.append(visib >= 0.1)
     assert np.mean(above) > 1 / 3, np.mean(above)
+    # the report's split of the counted GT into parts on the floor and parts on other parts
+    support = report["levels"]["full"]["recall_by_support"]
+    above, counted = np.array(above), np.array(counted)
+    assert support["parts"]["num_gt"] == int((above & counted).sum())
+    assert support["floor"]["num_gt"] == int((~above & counted).sum())
 
 
 def test_failure_modes_split_every_counted_gt(suite_run):
