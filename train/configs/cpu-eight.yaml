@@ -1,8 +1,9 @@
-# The demo model: all eight procedural parts in bins of the accuracy suite's typical clutter (15 to
-# 25 parts), learned on one CPU core in about an hour: 4 mm point-cloud input, 3 views of 320x256,
-# the cpu-small widths (0.37 M parameters). Chosen by 900-step pilots (benchmarks/RESULTS.md): wider
-# layers learned no faster per step and ran 17 % slower. Validation seed 1000, training seed 0,
-# both disjoint from the accuracy suite's bins (seeds 7101, 7201, 7301).
+# All eight procedural parts in bins of the accuracy suite's typical clutter (15 to 25 parts),
+# learned on one CPU core in about an hour: 4 mm point-cloud input, 3 views of 320x256, the
+# cpu-small widths (0.37 M parameters). Chosen by 900-step pilots (benchmarks/RESULTS.md): wider
+# layers learned no faster per step and ran 17 % slower, more rotation supervision did not help.
+# Reached typical-level AP 0.317 in 4,200 steps (58 min), short of a demo model. Training seed 0 and
+# validation seed 1000 are disjoint from the accuracy suite's bins (seeds 7101, 7201, 7301).
 model:
   representation: pc
   voxel_size: 0.004
