@@ -29,7 +29,7 @@ def rotation(axis, angle):
 
 def test_scene_to_refined_poses(device):
     gen = SceneGenerator(rig=CameraRig(num_cameras=4, image_sizes=((320, 256),)), num_objects=6, device=device)
-    scene = gen.generate(seed=5)
+    scene = gen.generate(seed=6)
     s = scene.sample
     lib = gen.library
 
