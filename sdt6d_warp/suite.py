@@ -14,9 +14,9 @@ For each level of `suite_levels` (sparse, typical, full) in the checkpoint's rig
 The report (a dict; `suite_report` writes it as JSON with the recall curve as a PNG beside it)
 holds per level AP (BOP24), AP25 (AP_MSSD), AP25mm, the per-object table (AP, AP_MSSD, AP_MSPD,
 AP_MSSD_mm, GT count, recall by visible fraction, why unfound GT were not found:
-metrics.failure_modes), the recall curve, recall of the parts lying on the floor and of those resting on others,
-seconds per scene by stage (median and mean) and the
-peak memory, with the device named by the caller.
+metrics.failure_modes), the recall curve, the recall of the parts lying on the floor and of those
+resting on others, seconds per scene by stage (median and mean) and the peak memory, with the
+device named by the caller.
 
 Peak memory: on CUDA the largest allocation torch held during the level
 (max_memory_allocated, reset per level) and Warp's memory pool high-water mark (since the
@@ -32,7 +32,6 @@ from pathlib import Path
 import numpy as np
 
 from .suite_levels import DEFAULT_BINS, LEVELS, SUITE_VERSION, check_held_out, level_generator
-
 
 ON_FLOOR = 0.002  # metres: a GT whose lowest point is this close to the floor lies on it
 
@@ -274,7 +273,8 @@ def run_suite(checkpoint: str | Path, out_dir: str | Path, levels=None, bins: in
         reset = _reset_peak_memory(dev)
         csv = out / "results" / f"{level.name}.csv"
         csv.parent.mkdir(parents=True, exist_ok=True)
-        seconds, parts_per_bin, heights = predict_level(predictor, scenes, csv, progress, desc=f"{level.name}: fuse + predict")
+        seconds, parts_per_bin, heights = predict_level(predictor, scenes, csv, progress,
+                                                        desc=f"{level.name}: fuse + predict")
         memory = _peak_memory(dev, reset)
         with tqdm(total=1, desc=f"{level.name}: score (BOP24)", disable=not progress, leave=False) as bar:
             scores = evaluate_results_csv(root, csv, split="test", exclude_obj_ids=d.exclude_obj_ids, gt_matches=True)
