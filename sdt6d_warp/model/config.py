@@ -149,7 +149,8 @@ class ModelConfig:
     """Shape of the network (paper Sec. 3.3-3.6).
 
     Input: `representation` "tsdf" (the sparse TSDF read-out P_sdf: the voxels' positions, and as
-    features `tsdf_features`: "phi" alone or "phi_weight", phi and log(1 + observation weight)) or
+    features `tsdf_features`: "phi" alone or "phi_weight", phi and log(1 + observation weight);
+    measured at 4 mm, 600 CPU steps, 20 held-out scenes: phi AP 0.488, phi_weight 0.071) or
     "pc" (the fused point cloud, features log(1 + count) + centroid offset, 4 channels),
     voxelised at `voxel_size` metres. `tsdf_max_abs_phi` keeps only TSDF voxels with
     |phi| <= it (1.0 keeps the whole band, as the paper).
