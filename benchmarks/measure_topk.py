@@ -57,7 +57,6 @@ def bin_counts(sample, objects, mc: ModelConfig, device: str) -> dict:
 
 def pose_head_peak(k: int, mc: ModelConfig, device: str, seed: int = 0) -> float:
     """Peak bytes of the pose head's forward + backward on k voxels of a bin-like surface set."""
-    from sdt6d_warp.model.blocks import subset  # noqa: F401 (the model's own subset path)
     from sdt6d_warp.model.pose import PoseHead
     from sdt6d_warp.sparse.tensor import SparseTensor
 
