@@ -1,8 +1,9 @@
 """Ahead-of-time CUDA compilation of the kernel modules with Warp's NVRTC path (no GPU needed).
 
-tests/test_cuda_compile.py drives this; `python3 -m sdt6d_warp._aot` runs the same plan from a
-shell and prints one line per (unit, architecture). A *unit* is one Warp module compiled by one
-`wp.compile_aot_module(module, arch=..., module_dir=<temporary>, use_ptx=False)` call:
+tests/test_cuda_compile.py drives this; `python3 benchmarks/measure_cuda_compile.py` runs the
+same plan from a shell and prints one line per (unit, architecture) with its compile time.
+A *unit* is one Warp module compiled by one call of
+`wp.compile_aot_module(module, arch=..., module_dir=<temporary>, use_ptx=False)`:
 
 - every module of sdt6d_warp.kernels whose import defines kernels (found by importing each file
   of the package, so a new kernel file is picked up without a list to edit), compiled with the
@@ -320,28 +321,3 @@ def compile_all(units: list, workers: int | None = None, out_dir: str | None = N
                     name, arch, seconds, error = u.name, a, 0.0, f"worker failed: {type(e).__name__}: {e}"
                 results[(name, arch)] = (seconds, error)
     return results
-
-
-def main(argv=None) -> int:
-    import argparse
-
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--full", action="store_true", help="every factory instance on every arch with cuBLASDx")
-    p.add_argument("--workers", type=int, default=None)
-    p.add_argument("--only", default=None, help="compile only units whose name contains this")
-    args = p.parse_args(argv)
-    pl = plan(full=args.full or os.environ.get("SDT6D_AOT_FULL") == "1")
-    for msg in pl.problems:
-        print("PROBLEM", msg)
-    units = [u for u in pl.units if args.only is None or args.only in u.name]
-    t0 = time.perf_counter()
-    res = compile_all(units, args.workers)
-    for (name, arch), (sec, err) in sorted(res.items()):
-        print(f"{'FAIL' if err else 'ok  '} {name} sm_{arch} {sec:.2f} s" + (f"\n{err}" if err else ""))
-    print(f"{len(res)} compiles, {sum(s for s, _ in res.values()):.1f} s of compile time, "
-          f"{time.perf_counter() - t0:.1f} s wall")
-    return 1 if pl.problems or any(e for _, e in res.values()) else 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())

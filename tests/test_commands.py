@@ -214,11 +214,10 @@ def test_python_m_train_is_the_train_command(tmp_path):
 
 
 def test_no_module_outside_the_commands_package_parses_arguments():
-    # sdt6d_warp/_aot.py is the kernels' ahead-of-time compile tool for developers, not a command
-    exempt = {REPO / "sdt6d_warp" / "_aot.py"}
+    # the developers' tools (benchmarks/) parse their own arguments; the library and training do not
     for folder in ("sdt6d_warp", "train", "kernels"):
         for path in (REPO / folder).rglob("*.py"):
-            if "commands" in path.relative_to(REPO).parts or path in exempt:
+            if "commands" in path.relative_to(REPO).parts:
                 continue
             for node in ast.walk(ast.parse(path.read_text())):
                 names = [a.name for a in node.names] if isinstance(node, ast.Import) else \

@@ -39,7 +39,7 @@ Compiles run in parallel, one spawned process per core, the two cuBLASDx builds 
 compiles, about 3 minutes of CPU time with a cold cache (about 2 warm); measured 2.5-2.8
 minutes wall here under the shared load. SDT6D_AOT_FULL=1 compiles every warp_tiles instance
 with cuBLASDx for all four architectures (for a many-core machine); SDT6D_AOT_WORKERS sets the
-process count. `python3 -m sdt6d_warp._aot` runs the same plan from a shell.
+process count. `python3 benchmarks/measure_cuda_compile.py` runs the same plan from a shell.
 
 A failing unit reports the module, the instance and the architecture, with Warp's exception
 and NVRTC's log.
