@@ -28,7 +28,7 @@ def demo_run(tmp_path_factory):
 
 
 def test_demo_with_the_shipped_checkpoint_detects_objects(tmp_path, capsys):
-    # the package's own checkpoint (cpu-small.yaml, trained on a CPU): real detections on held-out
+    # the package's own checkpoint (cpu-eight.yaml, trained on a CPU): real detections on held-out
     # scenes of its rig, not a stand-in
     from importlib.resources import files
 

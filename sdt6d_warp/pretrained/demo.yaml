@@ -2,7 +2,8 @@ model:
   representation: pc
   voxel_size: 0.004
   tsdf_max_abs_phi: 1.0
-  num_classes: 3
+  tsdf_features: phi
+  num_classes: 8
   stem_channels: 16
   stem_blocks: 1
   coarse_factor: 10
@@ -64,21 +65,18 @@ decode:
   icp_distance_rel: 0.1
 data:
   source: synthetic
-  parts:
-  - hex_nut
-  - angle_bracket
-  - spur_gear
+  parts: null
   num_objects:
-  - 3
-  - 8
+  - 15
+  - 25
   cameras: 3
   image_size:
   - 320
   - 256
   train_seed: 0
-  train_scenes: 4000
+  train_scenes: 20000
   val_seed: 1000
-  val_scenes: 20
+  val_scenes: 16
   root: null
   train_split: train_pbr
   val_split: val
@@ -98,24 +96,24 @@ data:
   num_workers: 0
   cache_dir: null
 train:
-  epochs: 16
+  epochs: 90
   roi_warmup_epochs: 1
   force_gt_epochs: 2
   batch_size: 1
-  steps_per_epoch: 150
+  steps_per_epoch: 300
   lr: 0.002
   min_lr_ratio: 0.05
   weight_decay: 0.0001
   betas:
   - 0.9
   - 0.999
-  warmup_steps: 50
+  warmup_steps: 100
   grad_clip: 10.0
   precision: fp32
   seed: 0
   deterministic: false
-  checkpoint_every: 50
-  validate_every: 1
-  log_every: 10
+  checkpoint_every: 100
+  validate_every: 2
+  log_every: 50
   best_metric: AP
   cpu_threads: 1
