@@ -51,6 +51,14 @@ def median_seconds(fn, device: str, reps: int, warmup: int = 0) -> float:
     return statistics.median(times)
 
 
+def add_held_out_arguments(parser) -> None:
+    """The options of a measurement on held-out scenes of a checkpoint's rig (held_out_scenes)."""
+    parser.add_argument("--checkpoint", required=True)
+    parser.add_argument("--scenes", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=3000, help="scene seed (never a training or validation seed)")
+    parser.add_argument("--device", default="cpu")
+
+
 def held_out_scenes(checkpoint: str, seed: int, count: int, device: str):
     """A trained checkpoint and `count` generated scenes of `seed` in its rig: (model, config, step,
     objects on the device, SyntheticScenes, Batcher). Refuses a seed the checkpoint trained or

@@ -15,15 +15,12 @@ import torch
 from sdt6d_warp.metrics.bop_ap import evaluate_bop24
 from sdt6d_warp.metrics.sample_eval import detections_to_estimates, eval_models_of_parts, image_gt_of_sample
 from sdt6d_warp.model.decode import decode
-from _common import held_out_scenes  # noqa: E402
+from _common import add_held_out_arguments, held_out_scenes  # noqa: E402
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", required=True)
-    ap.add_argument("--scenes", type=int, default=20)
-    ap.add_argument("--seed", type=int, default=3000, help="scene seed (never a training or validation seed)")
-    ap.add_argument("--device", default="cpu")
+    add_held_out_arguments(ap)
     ap.add_argument("--defaults-only", action="store_true", help="score the checkpoint's decoding settings alone")
     args = ap.parse_args()
     torch.set_num_threads(1)

@@ -19,7 +19,7 @@ import torch
 from torch.profiler import ProfilerActivity, profile
 
 from sdt6d_warp.model.criterion import SDT6DCriterion
-from _common import device_name, held_out_scenes  # noqa: E402
+from _common import add_held_out_arguments, device_name, held_out_scenes  # noqa: E402
 
 STAGES = ("stem", "roi", "lift", "objectness", "topk", "pose")
 
@@ -38,10 +38,7 @@ def stage_milliseconds(prof, device: str) -> dict:
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--checkpoint", required=True)
-    ap.add_argument("--scenes", type=int, default=20)
-    ap.add_argument("--seed", type=int, default=3000, help="scene seed (never a training or validation seed)")
-    ap.add_argument("--device", default="cpu")
+    add_held_out_arguments(ap)
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
